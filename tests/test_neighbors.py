@@ -1,0 +1,223 @@
+import pytest
+import torch
+from conftest import jittered_lattice, pair_set
+
+from torchsph import BACKENDS, Domain, find_neighbors, torch_cluster_available
+from torchsph.neighbors import _cell_list
+
+FAST = [b for b in BACKENDS if b != "brute_force"]
+
+
+def backend_ok(backend, domain=None):
+    if backend == "torch_cluster":
+        if not torch_cluster_available():
+            pytest.skip("torch-cluster is not installed")
+        if domain is not None and domain.any_periodic:
+            pytest.skip("torch-cluster has no periodic search")
+
+
+def check_against_brute_force(pos, radius, backend, **kw):
+    ref = find_neighbors(pos, radius, backend="brute_force", **kw)
+    got = find_neighbors(pos, radius, backend=backend, **kw)
+    assert len(got) == len(ref)  # as many pairs: no duplicates
+    assert pair_set(got) == pair_set(ref)
+    assert bool((got.i[1:] >= got.i[:-1]).all()), "pairs must be sorted by receiver"
+    # the pair fields are consistent with the pairs
+    dom = kw.get("domain")
+    pos_w = dom.wrap(pos) if dom is not None else pos
+    r = dom.displacement(pos_w[got.i], pos_w[got.j]) if dom is not None else pos[got.i] - pos[got.j]
+    torch.testing.assert_close(got.r_ij, r)
+    torch.testing.assert_close(got.distance, r.norm(dim=1))
+    assert bool((got.distance < radius).all())
+    return got
+
+
+@pytest.mark.parametrize("backend", FAST)
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("radius", [0.05, 0.13, 0.4])
+def test_random_points(backend, dim, radius, dtype):
+    backend_ok(backend)
+    g = torch.Generator().manual_seed(dim)
+    pos = torch.rand(1500, dim, generator=g).to(dtype) * torch.tensor([1.0, 0.7, 0.5][:dim], dtype=dtype)
+    check_against_brute_force(pos, radius, backend)
+
+
+@pytest.mark.parametrize("backend", FAST)
+@pytest.mark.parametrize("dim", [2, 3])
+def test_lattice_with_exact_ties(backend, dim, dtype):
+    """On an exact lattice with radius = 2 spacings many pairs sit exactly on the radius."""
+    backend_ok(backend)
+    # integer coordinates: the distance 2 is exact, so pairs at the radius are reliably excluded
+    pos = jittered_lattice(9 if dim == 3 else 25, dim, spacing=1.0, jitter=0.0).to(dtype)
+    got = check_against_brute_force(pos, 2.0, backend)
+    interior = (pos - pos.mean(0)).abs().max(1).values < 1.5
+    counts = got.counts()[interior]
+    expected = {2: 8, 3: 26}[dim]  # lattice points with |k|^2 < 4, self excluded
+    assert (counts == expected).all()
+
+
+@pytest.mark.parametrize("backend", FAST)
+@pytest.mark.parametrize("dim", [2, 3])
+def test_jittered_lattice(backend, dim, dtype):
+    backend_ok(backend)
+    pos = jittered_lattice(8 if dim == 3 else 30, dim, spacing=0.01, jitter=0.3).to(dtype)
+    check_against_brute_force(pos, 0.02, backend)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize(
+    "periodic,size",
+    [
+        ("all", 1.0),
+        ("first", 1.0),
+        ("last", 1.0),
+        ("all", 0.25),  # period of 2.5 radii: stencils wrap onto themselves
+        ("all", 0.2),  # period of exactly 2 radii
+    ],
+)
+def test_periodic(dim, periodic, size, dtype):
+    flags = {"all": [True] * dim, "first": [True] + [False] * (dim - 1), "last": [False] * (dim - 1) + [True]}
+    dom = Domain(lower=[-0.3] * dim, upper=[-0.3 + size] * dim, periodic=flags[periodic])
+    g = torch.Generator().manual_seed(7)
+    pos = (torch.rand(800, dim, generator=g) * size - 0.3).to(dtype)
+    got = check_against_brute_force(pos, 0.1, "cell_list", domain=dom)
+    # pairs across the period exist
+    raw = (pos[got.i] - pos[got.j]).norm(dim=1)
+    assert bool((raw > 0.1 + 1e-6).any())
+
+
+def test_periodic_accepts_unwrapped_positions():
+    dom = Domain([0, 0], [1, 1], periodic=[True, True])
+    g = torch.Generator().manual_seed(3)
+    pos = torch.rand(400, 2, generator=g, dtype=torch.float64)
+    shifted = pos + torch.randint(-2, 3, pos.shape, generator=g).double()
+    a = find_neighbors(pos, 0.1, domain=dom)
+    b = find_neighbors(shifted, 0.1, domain=dom)
+    assert pair_set(a) == pair_set(b)
+    torch.testing.assert_close(a.distance, b.distance)
+
+
+@pytest.mark.parametrize("backend", FAST)
+@pytest.mark.parametrize("dim", [2, 3])
+def test_batches_have_no_cross_pairs(backend, dim):
+    backend_ok(backend)
+    g = torch.Generator().manual_seed(5)
+    sizes = [300, 1, 0, 450]
+    # all scenes overlap in space: only the batch vector keeps them apart
+    pos = torch.rand(sum(sizes), dim, generator=g, dtype=torch.float64)
+    batch = torch.repeat_interleave(torch.arange(len(sizes)), torch.tensor(sizes))
+    got = check_against_brute_force(pos, 0.15, backend, batch=batch)
+    assert bool((batch[got.i] == batch[got.j]).all())
+    # equal to the per-scene searches
+    start = 0
+    for size in sizes:
+        alone = find_neighbors(pos[start : start + size], 0.15, backend=backend)
+        sel = (got.i >= start) & (got.i < start + size)
+        assert pair_set(alone) == {(i - start, j - start) for i, j in zip(got.i[sel].tolist(), got.j[sel].tolist())}
+        start += size
+
+
+def test_periodic_batch():
+    dom = Domain([0, 0, 0], [1, 1, 1], periodic=[True, False, True])
+    g = torch.Generator().manual_seed(11)
+    pos = torch.rand(900, 3, generator=g, dtype=torch.float64)
+    batch = (torch.arange(900) >= 400).long()
+    check_against_brute_force(pos, 0.12, "cell_list", batch=batch, domain=dom)
+
+
+@pytest.mark.parametrize("backend", list(BACKENDS))
+@pytest.mark.parametrize("n", [0, 1])
+def test_empty_and_single(backend, n):
+    backend_ok(backend)
+    nb = find_neighbors(torch.rand(n, 3), 0.5, backend=backend)
+    assert len(nb) == 0 and nb.num_nodes == n
+    assert nb.r_ij.shape == (0, 3) and nb.counts().shape == (n,)
+
+
+def test_coincident_points_are_neighbours():
+    pos = torch.tensor([[0.5, 0.5], [0.5, 0.5], [0.9, 0.9]])
+    nb = find_neighbors(pos, 0.1)
+    assert pair_set(nb) == {(0, 1), (1, 0)}
+    assert (nb.distance == 0).all()
+
+
+def test_chunked_search_equals_unchunked():
+    """A tiny candidate budget forces many chunks; the result must not change."""
+    pos = jittered_lattice(10, 3, spacing=0.01, jitter=0.5)
+    whole = _cell_list(pos, 0.02, None, None)
+    chunked = _cell_list(pos, 0.02, None, None, max_candidates=3000)
+    assert torch.equal(whole.i, chunked.i) and torch.equal(whole.j, chunked.j)
+
+
+@pytest.mark.parametrize("sub", [1, 2, 3])
+def test_cell_subdivision(sub):
+    pos = jittered_lattice(12, 3, spacing=0.01, jitter=0.5)
+    ref = find_neighbors(pos, 0.02, backend="brute_force")
+    assert pair_set(_cell_list(pos, 0.02, None, None, sub=sub)) == pair_set(ref)
+
+
+def test_sparse_grid_falls_back_to_search():
+    """Two far-apart clusters: the dense cell table would be huge, the sorted search is used."""
+    g = torch.Generator().manual_seed(2)
+    a = torch.rand(200, 3, generator=g, dtype=torch.float64) * 0.1
+    pos = torch.cat([a, a[:50] + 1000.0])
+    check_against_brute_force(pos, 0.03, "cell_list")
+
+
+# ------------------------------------------------------------------------------ bad input
+
+
+@pytest.mark.parametrize(
+    "pos,match",
+    [
+        (torch.rand(10), r"shape \[N, d\] with d = 2 or 3"),
+        (torch.rand(10, 4), r"shape \[N, d\] with d = 2 or 3"),
+        (torch.randint(0, 3, (10, 2)), "floating tensor"),
+        (torch.tensor([[0.0, float("nan")], [1.0, 1.0]]), r"NaN or Inf \(first rows: \[0\]\)"),
+        (torch.tensor([[0.0, float("inf")], [1.0, 1.0]]), "NaN or Inf"),
+    ],
+)
+def test_bad_positions(pos, match):
+    with pytest.raises(ValueError, match=match):
+        find_neighbors(pos, 0.1)
+
+
+@pytest.mark.parametrize("radius", [0.0, -0.1, float("nan"), float("inf"), "a"])
+def test_bad_radius(radius):
+    with pytest.raises(ValueError, match="radius must be"):
+        find_neighbors(torch.rand(10, 2), radius)
+
+
+def test_bad_batch():
+    pos = torch.rand(4, 2)
+    with pytest.raises(ValueError, match="must be sorted"):
+        find_neighbors(pos, 0.1, batch=torch.tensor([0, 1, 0, 1]))
+    with pytest.raises(ValueError, match=r"batch must have shape \[4\]"):
+        find_neighbors(pos, 0.1, batch=torch.tensor([0, 0, 1]))
+    with pytest.raises(ValueError, match="integer tensor"):
+        find_neighbors(pos, 0.1, batch=torch.tensor([0.0, 0, 1, 1]))
+    with pytest.raises(ValueError, match=">= 0"):
+        find_neighbors(pos, 0.1, batch=torch.tensor([-1, 0, 1, 1]))
+
+
+def test_unknown_backend_lists_valid_ones():
+    with pytest.raises(ValueError, match="unknown neighbour backend 'kdtree'.*'brute_force'.*'cell_list'"):
+        find_neighbors(torch.rand(4, 2), 0.1, backend="kdtree")
+
+
+def test_domain_checks():
+    with pytest.raises(ValueError, match="domain is 3D but pos is 2D"):
+        find_neighbors(torch.rand(4, 2), 0.1, domain=Domain([0, 0, 0], [1, 1, 1]))
+    with pytest.raises(ValueError, match="periodic axis 0 has length 0.15 < 2 \\* radius"):
+        find_neighbors(torch.rand(4, 2), 0.1, domain=Domain([0, 0], [0.15, 1], periodic=[True, False]))
+
+
+def test_torch_cluster_refuses_periodic():
+    with pytest.raises(ValueError, match="does not support periodic"):
+        find_neighbors(torch.rand(4, 2), 0.1, domain=Domain([0, 0], [1, 1], [True, True]), backend="torch_cluster")
+
+
+@pytest.mark.skipif(torch_cluster_available(), reason="torch-cluster is installed")
+def test_torch_cluster_missing_says_how_to_install():
+    with pytest.raises(ValueError, match="--no-build-isolation torch-cluster"):
+        find_neighbors(torch.rand(4, 2), 0.1, backend="torch_cluster")

@@ -1,0 +1,27 @@
+"""torchsph: implicit incompressible SPH (IISPH) in PyTorch."""
+
+__version__ = "0.1.0"
+
+from . import ops
+from .domain import Domain
+from .kernels import KERNELS, CubicSpline, Kernel, WendlandC2, get_kernel, register_kernel
+from .neighbors import BACKENDS, Neighbors, find_neighbors, torch_cluster_available
+from .state import BOUNDARY, FLUID, ParticleState
+
+__all__ = [
+    "BACKENDS",
+    "BOUNDARY",
+    "CubicSpline",
+    "Domain",
+    "FLUID",
+    "KERNELS",
+    "Kernel",
+    "Neighbors",
+    "ParticleState",
+    "WendlandC2",
+    "find_neighbors",
+    "get_kernel",
+    "ops",
+    "register_kernel",
+    "torch_cluster_available",
+]

@@ -1,0 +1,121 @@
+"""SPH smoothing kernels with compact support ``2h``.
+
+``h`` is the smoothing length; the scenes use ``h`` = particle spacing, so the support radius
+is two spacings. A kernel is an object with ``W(r)``, ``dW(r)`` (the radial derivative) and
+``grad(r_ij, r)`` (the gradient with respect to ``x_i``, pointing along ``r_ij = x_i - x_j``
+times ``dW``). New kernels are added with :func:`register_kernel` and are then picked up by
+:func:`get_kernel` and by the kernel tests, which parametrize over :data:`KERNELS`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, Dict, Type
+
+import torch
+
+from ._checks import check_choice, check_dim, check_positive
+
+KERNELS: Dict[str, Type["Kernel"]] = {}
+
+
+def register_kernel(name: str) -> Callable[[Type["Kernel"]], Type["Kernel"]]:
+    """Class decorator: make a kernel available to :func:`get_kernel` under ``name``."""
+
+    def deco(cls):
+        if name in KERNELS:
+            raise ValueError(f"kernel {name!r} is already registered")
+        KERNELS[name] = cls
+        cls.name = name
+        return cls
+
+    return deco
+
+
+def get_kernel(name: str, dim: int, h: float) -> "Kernel":
+    """Kernel ``name`` for dimension ``dim`` and smoothing length ``h`` (support ``2h``)."""
+    check_choice("kernel", name, KERNELS)
+    return KERNELS[name](dim, h)
+
+
+class Kernel:
+    """Base class: radial kernel ``W(r) = sigma_d / h^d * f(r / h)`` on support ``2h``."""
+
+    name = "abstract"
+    support_factor = 2.0
+
+    def __init__(self, dim: int, h: float):
+        self.dim = check_dim(dim)
+        self.h = check_positive("smoothing length h", h)
+        self.support = self.support_factor * self.h
+        self.norm = self.sigma(self.dim) / self.h**self.dim
+
+    @staticmethod
+    def sigma(dim: int) -> float:
+        raise NotImplementedError
+
+    def _f(self, q: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _df(self, q: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def W(self, r: torch.Tensor) -> torch.Tensor:
+        """Kernel value at distance ``r`` (any shape); 0 at and beyond the support."""
+        return self.norm * self._f(r / self.h)
+
+    def W0(self) -> float:
+        """``W(0)``, the self contribution."""
+        return float(self.norm * self._f(torch.zeros((), dtype=torch.float64)))
+
+    def dW(self, r: torch.Tensor) -> torch.Tensor:
+        """Radial derivative ``dW/dr`` at distance ``r``."""
+        return (self.norm / self.h) * self._df(r / self.h)
+
+    def grad(self, r_ij: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        """``grad_i W(|x_i - x_j|)`` for pair vectors ``r_ij [E, d]`` and distances ``r [E]``.
+
+        Zero for coincident points (``r = 0``) instead of NaN.
+        """
+        safe = torch.where(r > 0, r, torch.ones_like(r))
+        scale = torch.where(r > 0, self.dW(r) / safe, torch.zeros_like(r))
+        return r_ij * scale.unsqueeze(-1)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(dim={self.dim}, h={self.h:g})"
+
+
+@register_kernel("cubic_spline")
+class CubicSpline(Kernel):
+    """Cubic B-spline (M4) kernel, support ``2h`` (Monaghan 1992; Monaghan & Lattanzio 1985)."""
+
+    @staticmethod
+    def sigma(dim: int) -> float:
+        return {2: 10.0 / (7.0 * math.pi), 3: 1.0 / math.pi}[dim]
+
+    def _f(self, q):
+        inner = 1.0 - 1.5 * q**2 + 0.75 * q**3
+        outer = 0.25 * (2.0 - q).clamp(min=0.0) ** 3
+        return torch.where(q < 1.0, inner, outer)
+
+    def _df(self, q):
+        inner = -3.0 * q + 2.25 * q**2
+        outer = -0.75 * (2.0 - q).clamp(min=0.0) ** 2
+        return torch.where(q < 1.0, inner, outer)
+
+
+@register_kernel("wendland_c2")
+class WendlandC2(Kernel):
+    """Wendland C2 kernel, support ``2h`` (Wendland 1995; Dehnen & Aly 2012)."""
+
+    @staticmethod
+    def sigma(dim: int) -> float:
+        return {2: 7.0 / (4.0 * math.pi), 3: 21.0 / (16.0 * math.pi)}[dim]
+
+    def _f(self, q):
+        t = (1.0 - 0.5 * q).clamp(min=0.0)
+        return t**4 * (2.0 * q + 1.0)
+
+    def _df(self, q):
+        t = (1.0 - 0.5 * q).clamp(min=0.0)
+        return -5.0 * q * t**3

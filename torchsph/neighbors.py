@@ -1,0 +1,403 @@
+"""Exact fixed-radius neighbour search.
+
+One public function, :func:`find_neighbors`, with private backends:
+
+* ``"cell_list"``: pure torch, batched, periodic, memory-bounded; the default.
+* ``"torch_cluster"``: torch-cluster's ``radius_graph`` where installed (non-periodic only).
+* ``"brute_force"``: all pairs, O(N^2) in chunks; the test oracle.
+
+Every backend returns the same pairs: all ordered pairs ``(i, j)``, ``i != j``, of one scene
+with ``|r_ij| < radius``, where ``r_ij = x_i - x_j`` (minimum image on periodic axes). Pairs are
+sorted by the receiver ``i``. Nothing is ever truncated.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Dict, Optional
+
+import torch
+
+from ._checks import check_batch, check_choice, check_positions, check_positive
+from .domain import Domain
+
+# Grid cells are made this much larger than the search radius so that a pair just inside the
+# radius is never missed through rounding in the cell coordinates; the final test is exact.
+_MARGIN = 1e-4
+
+
+@dataclass
+class Neighbors:
+    """A neighbour list: pair ``e`` links receiver ``i[e]`` with sender ``j[e]``.
+
+    Attributes:
+        i: receiver index per pair ``[E]`` (results of pair sums are scattered onto ``i``).
+        j: sender index per pair ``[E]``.
+        r_ij: ``x_i - x_j`` per pair, minimum image on periodic axes ``[E, d]``.
+        distance: ``|r_ij|`` per pair ``[E]``.
+        num_nodes: number of particles N the indices refer to.
+        radius: the search radius (pairs satisfy ``distance < radius``).
+    """
+
+    i: torch.Tensor  # [E]
+    j: torch.Tensor  # [E]
+    r_ij: torch.Tensor  # [E, d]
+    distance: torch.Tensor  # [E]
+    num_nodes: int
+    radius: float
+
+    def __len__(self) -> int:
+        return int(self.i.shape[0])
+
+    def counts(self) -> torch.Tensor:
+        """Number of neighbours of each particle ``[N]`` (self not included)."""
+        return torch.bincount(self.i, minlength=self.num_nodes)
+
+    def select(self, mask: torch.Tensor) -> "Neighbors":
+        """The pairs where ``mask [E]`` is true (order kept)."""
+        idx = mask.nonzero().squeeze(1)
+        return Neighbors(self.i[idx], self.j[idx], self.r_ij[idx], self.distance[idx], self.num_nodes, self.radius)
+
+
+def _empty(n: int, d: int, radius: float, like: torch.Tensor) -> Neighbors:
+    e = torch.empty(0, dtype=torch.long, device=like.device)
+    return Neighbors(e, e.clone(), like.new_empty((0, d)), like.new_empty(0), n, radius)
+
+
+def _finish(pos, i, j, radius, domain, batch) -> Neighbors:
+    """Exact test ``|r_ij| < radius`` and ``i != j`` on candidate pairs (shared by all backends)."""
+    r_ij = pos[i] - pos[j] if domain is None else domain.displacement(pos[i], pos[j])
+    d2 = (r_ij * r_ij).sum(dim=1)
+    keep = (d2 < radius * radius) & (i != j)
+    if batch is not None:
+        keep &= batch[i] == batch[j]
+    idx = keep.nonzero().squeeze(1)
+    r_ij = r_ij[idx]
+    return Neighbors(i[idx], j[idx], r_ij, d2[idx].sqrt(), pos.shape[0], radius)
+
+
+# --------------------------------------------------------------------------------------------
+# brute force
+# --------------------------------------------------------------------------------------------
+
+
+def _brute_force(pos, radius, batch, domain, *, max_pairs: int = 1 << 24) -> Neighbors:
+    n, d = pos.shape
+    rows = max(1, max_pairs // max(n, 1))
+    parts = []
+    all_j = torch.arange(n, device=pos.device)
+    for start in range(0, n, rows):
+        ii = torch.arange(start, min(n, start + rows), device=pos.device)
+        i = ii.repeat_interleave(n)
+        j = all_j.repeat(ii.numel())
+        parts.append(_finish(pos, i, j, radius, domain, batch))
+    return _concat(parts, n, d, radius, pos)
+
+
+def _concat(parts, n, d, radius, like) -> Neighbors:
+    if not parts:
+        return _empty(n, d, radius, like)
+    if len(parts) == 1:
+        return parts[0]
+    return Neighbors(
+        torch.cat([p.i for p in parts]),
+        torch.cat([p.j for p in parts]),
+        torch.cat([p.r_ij for p in parts]),
+        torch.cat([p.distance for p in parts]),
+        n,
+        radius,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# cell list
+# --------------------------------------------------------------------------------------------
+
+
+class _Grid:
+    """A uniform grid of cells of side ``>= radius / sub``, stored sorted (compact, no hashing).
+
+    Particles are sorted by their linear cell key (scene slowest, the "row" axis fastest), so
+    the cells ``c - sub .. c + sub`` along the row axis are one contiguous run of the sorted
+    order. Each particle therefore has ``(2 sub + 1)^(d-1)`` candidate runs, found by lookups in
+    a per-cell start table (dense over occupied space) rather than by hashing or searching.
+    """
+
+    def __init__(self, pos, radius, batch, domain, sub):
+        n, d = pos.shape
+        self.n, self.d, self.sub = n, d, sub
+        dev = pos.device
+        x = pos.detach().double()
+        periodic = list(domain.periodic) if domain is not None else [False] * d
+        reach = radius * (1.0 + _MARGIN)
+        lo = x.min(dim=0).values
+        hi = x.max(dim=0).values
+        # the row axis (fastest in the key): a non-periodic one where there is one
+        row = next((a for a in range(d) if not periodic[a]), 0)
+        self.order = [a for a in range(d) if a != row] + [row]  # slow -> fast
+        coords, ncell, wrap = [], [], []
+        for a in self.order:
+            if periodic[a]:
+                length = domain.size[a]
+                m = max(1, int(length // (reach / sub)))
+                xa = torch.remainder(x[:, a] - domain.lower[a], length)
+                c = (xa / (length / m)).floor().long().clamp_(0, m - 1)
+            else:
+                m = int(((hi[a] - lo[a]) / (reach / sub)).floor().item()) + 1
+                c = ((x[:, a] - lo[a]) / (reach / sub)).floor().long().clamp_(0, m - 1)
+            coords.append(c)
+            ncell.append(m)
+            wrap.append(bool(periodic[a]))
+        self.coords, self.ncell, self.wrap = coords, ncell, wrap
+        nscene = int(batch[-1].item()) + 1 if batch is not None else 1
+        self.batch = batch
+        cells = nscene
+        for m in ncell:
+            cells *= m
+        key = batch.clone() if batch is not None else torch.zeros(n, dtype=torch.long, device=dev)
+        for c, m in zip(coords, ncell):
+            key = key * m + c
+        self.sorted_key, self.perm = torch.sort(key)
+        self.dense = cells <= 8 * n + 4096
+        if self.dense:
+            counts = torch.bincount(key, minlength=cells)
+            self.cell_end = torch.cumsum(counts, 0)
+            self.cell_start = self.cell_end - counts
+        self.cells = cells
+
+    def _run(self, key_lo: torch.Tensor, key_hi: torch.Tensor):
+        """Sorted-order range ``[start, end)`` holding cells ``key_lo .. key_hi`` (inclusive)."""
+        if self.dense:
+            return self.cell_start[key_lo], self.cell_end[key_hi]
+        start = torch.searchsorted(self.sorted_key, key_lo)
+        end = torch.searchsorted(self.sorted_key, key_hi, right=True)
+        return start, end
+
+    def windows(self, s: int, e: int):
+        """Candidate runs ``(start, count)`` into the sorted order for particles ``s..e-1``: ``[C, R]``."""
+        sub = self.sub
+        b = self.batch[s:e] if self.batch is not None else self.coords[0].new_zeros(e - s)
+        *slow, (c_row, m_row, wrap_row) = [(c[s:e], m, w) for c, m, w in zip(self.coords, self.ncell, self.wrap)]
+        # runs along the row axis: [c - sub, c + sub], clipped, plus the wrapped parts if periodic
+        if wrap_row and 2 * sub + 1 >= m_row:
+            spans = [(torch.zeros_like(c_row), torch.full_like(c_row, m_row - 1))]
+        elif wrap_row:
+            spans = [
+                ((c_row - sub).clamp(min=0), (c_row + sub).clamp(max=m_row - 1)),
+                (c_row - sub + m_row, torch.full_like(c_row, m_row - 1)),  # empty unless c - sub < 0
+                (torch.zeros_like(c_row), c_row + sub - m_row),  # empty unless c + sub >= m
+            ]
+        else:
+            spans = [((c_row - sub).clamp(min=0), (c_row + sub).clamp(max=m_row - 1))]
+        offsets = []
+        for _, m, w in slow:
+            offsets.append(sorted({o % m for o in range(-sub, sub + 1)}) if w else list(range(-sub, sub + 1)))
+        starts, counts = [], []
+        for combo in itertools.product(*offsets):
+            base = b.clone()
+            valid = torch.ones_like(b, dtype=torch.bool)
+            for (c, m, w), o in zip(slow, combo):
+                ca = c + o
+                if w:
+                    ca = torch.remainder(ca, m)
+                else:
+                    valid &= (ca >= 0) & (ca < m)
+                    ca = ca.clamp(0, m - 1)
+                base = base * m + ca
+            base = base * m_row
+            for s_lo, s_hi in spans:
+                ok = valid & (s_hi >= s_lo)
+                k_lo = base + s_lo.clamp(0, m_row - 1)
+                k_hi = base + s_hi.clamp(0, m_row - 1)
+                start, end = self._run(k_lo, k_hi)
+                starts.append(start)
+                counts.append(torch.where(ok, end - start, torch.zeros_like(start)))
+        return torch.stack(starts, 1), torch.stack(counts, 1)
+
+
+def _cell_list(pos, radius, batch, domain, *, sub: int = 2, max_candidates: int = 1 << 22) -> Neighbors:
+    n, d = pos.shape
+    grid = _Grid(pos, radius, batch, domain, sub)
+    periodic = domain.periodic if domain is not None else (False,) * d
+    size = domain.size if domain is not None else (0.0,) * d
+    # one contiguous column per axis: 1D gathers are the fastest gathers torch has
+    x_i = [pos[:, a].contiguous() for a in range(d)]
+    x_s = [pos[grid.perm, a].contiguous() for a in range(d)]
+    # candidate runs of every particle, then chunks of particles with bounded candidate work
+    step = max(1, max_candidates // 64)
+    runs = [grid.windows(s, min(n, s + step)) for s in range(0, n, step)]
+    run_start = torch.cat([r[0] for r in runs]) if len(runs) > 1 else runs[0][0]
+    run_count = torch.cat([r[1] for r in runs]) if len(runs) > 1 else runs[0][1]
+    del runs
+    per_particle = run_count.sum(1)
+    r2 = radius * radius
+    parts = []
+    for s, e in _chunk_bounds(per_particle, max_candidates):
+        idx = torch.arange(s, e, device=pos.device)
+        start, count = run_start[s:e], run_count[s:e]
+        count_flat = count.reshape(-1)
+        total = int(per_particle[s:e].sum().item())
+        if total == 0:
+            continue
+        offsets = torch.cumsum(count_flat, 0) - count_flat
+        shift = (start.reshape(-1) - offsets).repeat_interleave(count_flat, output_size=total)
+        sorted_j = torch.arange(total, device=pos.device).add_(shift)
+        i = idx.repeat_interleave(per_particle[s:e], output_size=total)
+        d2 = None
+        for a in range(d):
+            diff = x_i[a].index_select(0, i).sub_(x_s[a].index_select(0, sorted_j))
+            if periodic[a]:
+                diff.sub_(torch.round(diff / size[a]).mul_(size[a]))
+            d2 = diff.square_() if d2 is None else d2.add_(diff.square_())
+        keep = (d2 < r2).nonzero().squeeze(1)
+        i = i.index_select(0, keep)
+        j = grid.perm.index_select(0, sorted_j.index_select(0, keep))
+        not_self = (i != j).nonzero().squeeze(1)
+        i, j = i.index_select(0, not_self), j.index_select(0, not_self)
+        r_ij = pos.index_select(0, i) - pos.index_select(0, j)
+        if domain is not None and domain.any_periodic:
+            r_ij = domain.displacement(r_ij, torch.zeros_like(r_ij))
+        parts.append(Neighbors(i, j, r_ij, r_ij.square().sum(1).sqrt(), n, radius))
+    return _concat(parts, n, d, radius, pos)
+
+
+def _chunk_bounds(per_particle: torch.Tensor, budget: int):
+    """Split ``0..N`` into consecutive ranges whose summed work stays near ``budget``."""
+    n = per_particle.shape[0]
+    if n == 0:
+        return []
+    csum = torch.cumsum(per_particle, 0).cpu()
+    total = int(csum[-1])
+    if total <= budget:
+        return [(0, n)]
+    cuts = torch.searchsorted(csum, torch.arange(budget, total, budget, dtype=csum.dtype), right=True).tolist()
+    edges = [0] + [c for c in cuts if 0 < c < n] + [n]
+    edges = sorted(set(edges))
+    return list(zip(edges[:-1], edges[1:]))
+
+
+# --------------------------------------------------------------------------------------------
+# torch-cluster
+# --------------------------------------------------------------------------------------------
+
+
+def torch_cluster_available() -> bool:
+    """Whether the optional torch-cluster backend can be imported."""
+    try:
+        import torch_cluster  # noqa: F401
+    except Exception:  # a broken binary install raises OSError or RuntimeError, not ImportError
+        return False
+    return True
+
+
+def _neighbor_bound(pos, radius, batch) -> int:
+    """An upper bound on any particle's neighbour count: the most particles in a 3^d cell block."""
+    n, d = pos.shape
+    reach = radius * (1.0 + _MARGIN)
+    x = pos.detach().double()
+    c = ((x - x.min(dim=0).values) / reach).floor().long()
+    dims = (c.max(dim=0).values + 1).tolist()
+    nscene = int(batch[-1].item()) + 1 if batch is not None else 1
+    cells = nscene
+    for m in dims:
+        cells *= m
+    key = batch.clone() if batch is not None else torch.zeros(n, dtype=torch.long, device=pos.device)
+    for a in range(d):
+        key = key * dims[a] + c[:, a]
+    if cells > 8 * n + 1024:  # sparse: do not build a dense grid
+        return int(torch.unique(key, return_counts=True)[1].max().item()) * 3**d
+    grid = torch.bincount(key, minlength=cells).reshape(nscene, *dims).to(torch.float64)
+    for axis in range(1, d + 1):
+        pad = [0, 0] * d
+        pad[2 * (d - axis)] = pad[2 * (d - axis) + 1] = 1
+        g = torch.nn.functional.pad(grid, pad)
+        length = grid.shape[axis]
+        grid = g.narrow(axis, 0, length) + g.narrow(axis, 1, length) + g.narrow(axis, 2, length)
+    return int(grid.max().item())
+
+
+def _torch_cluster(pos, radius, batch, domain) -> Neighbors:
+    if domain is not None and domain.any_periodic:
+        raise ValueError(
+            "backend 'torch_cluster' does not support periodic axes; use backend='cell_list' "
+            "(or 'auto', which picks it for periodic domains)"
+        )
+    if not torch_cluster_available():
+        raise ValueError(
+            "backend 'torch_cluster' needs the torch-cluster package: install torch first, then "
+            "`pip install --no-build-isolation torch-cluster`; or use backend='cell_list'"
+        )
+    import torch_cluster
+
+    n, d = pos.shape
+    cap = _neighbor_bound(pos, radius, batch) + 1
+    edge = torch_cluster.radius_graph(
+        pos, r=radius * (1.0 + _MARGIN), batch=batch, loop=False, max_num_neighbors=cap, flow="target_to_source"
+    )
+    i, j = edge[0], edge[1]
+    hits = torch.bincount(i, minlength=n)
+    if n and int(hits.max().item()) >= cap:
+        raise ValueError(
+            f"torch-cluster returned {int(hits.max())} neighbours for one particle, the cap {cap} it was "
+            "given; its result may be truncated. Use backend='cell_list'"
+        )
+    order = torch.argsort(i * n + j)
+    return _finish(pos, i[order], j[order], radius, None, batch)
+
+
+# --------------------------------------------------------------------------------------------
+
+
+BACKENDS: Dict[str, object] = {
+    "cell_list": _cell_list,
+    "torch_cluster": _torch_cluster,
+    "brute_force": _brute_force,
+}
+
+
+def find_neighbors(
+    pos: torch.Tensor,
+    radius: float,
+    *,
+    batch: Optional[torch.Tensor] = None,
+    domain: Optional[Domain] = None,
+    backend: str = "auto",
+) -> Neighbors:
+    """All pairs of particles closer than ``radius`` (exact; never truncated).
+
+    Args:
+        pos: positions ``[N, d]``, d = 2 or 3, float32 or float64, on any device.
+        radius: search radius (> 0); pairs satisfy ``|x_i - x_j| < radius``.
+        batch: scene index per particle ``[N]``, sorted (PyG style); pairs never cross scenes.
+        domain: the box; on its periodic axes pairs are found across the period with the minimum
+            image. Periodic axes need ``upper - lower >= 2 * radius``.
+        backend: ``"auto"`` (the cell list), ``"cell_list"``, ``"torch_cluster"`` (non-periodic,
+            needs torch-cluster) or ``"brute_force"`` (O(N^2), for tests).
+
+    Returns:
+        :class:`Neighbors` with pairs sorted by receiver ``i``, self pairs excluded.
+    """
+    check_choice("neighbour backend", backend, ["auto", *BACKENDS])
+    pos = check_positions(pos)
+    radius = check_positive("radius", radius)
+    n, d = pos.shape
+    batch = check_batch(batch, n, pos.device)
+    if domain is not None:
+        if domain.dim != d:
+            raise ValueError(f"domain is {domain.dim}D but pos is {d}D")
+        for a in range(d):
+            if domain.periodic[a] and domain.size[a] < 2 * radius:
+                raise ValueError(
+                    f"periodic axis {a} has length {domain.size[a]:g} < 2 * radius = {2 * radius:g}: a pair "
+                    "would interact through more than one image; enlarge the box or reduce the radius"
+                )
+        if not domain.any_periodic:
+            domain = None
+        else:
+            pos = domain.wrap(pos)
+    if n == 0:
+        return _empty(n, d, radius, pos)
+    if backend == "auto":
+        backend = "cell_list"
+    return BACKENDS[backend](pos, radius, batch, domain)
