@@ -29,3 +29,50 @@ def lattice(lower: Sequence[float], upper: Sequence[float], spacing: float, *, d
     if any(a.numel() == 0 for a in axes):
         return torch.empty((0, len(lower)), dtype=dtype, device=device)
     return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, len(lower))
+
+
+def box_walls(lower: Sequence[float], upper: Sequence[float], spacing: float, *, open_faces=(), dtype=torch.float64):
+    """One layer of boundary particles on the faces of the box ``[lower, upper]``: ``[M, d]``.
+
+    Each face is a grid of ``round(L / spacing) + 1`` points per direction (edges and corners
+    appear once). ``open_faces`` lists faces to leave out as ``(axis, side)`` with side 0 for
+    the lower and 1 for the upper face, e.g. ``[(1, 1)]`` for an open top with y up. The
+    resulting sampling is irregular at edges and corners; the boundary volumes of Akinci et
+    al. (2012) account for that.
+    """
+    spacing = check_positive("spacing", spacing)
+    d = len(lower)
+    counts = [max(1, int(round((hi - lo) / spacing))) for lo, hi in zip(lower, upper)]
+    keys = []
+    for axis in range(d):
+        for side in (0, 1):
+            if (axis, side) in set(map(tuple, open_faces)):
+                continue
+            ranges = [torch.arange(c + 1) for c in counts]
+            ranges[axis] = torch.tensor([0 if side == 0 else counts[axis]])
+            grid = torch.stack(torch.meshgrid(*ranges, indexing="ij"), -1).reshape(-1, d)
+            keys.append(grid)
+    if not keys:
+        return torch.empty((0, d), dtype=dtype)
+    idx = torch.unique(torch.cat(keys), dim=0)
+    lo = torch.tensor(lower, dtype=dtype)
+    step = torch.tensor([(hi - l0) / c for l0, hi, c in zip(lower, upper, counts)], dtype=dtype)
+    return lo + idx.to(dtype) * step
+
+
+def block(origin: Sequence[float], counts: Sequence[int], spacing: float, *, dtype=torch.float64):
+    """A lattice block of ``counts`` points per axis at ``origin + spacing * k``: ``[N, d]``."""
+    spacing = check_positive("spacing", spacing)
+    axes = [origin[a] + spacing * torch.arange(int(c), dtype=dtype) for a, c in enumerate(counts)]
+    if any(int(c) <= 0 for c in counts):
+        return torch.empty((0, len(counts)), dtype=dtype)
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(counts))
+
+
+def lattice_kernel_sum(kernel) -> float:
+    """``sum_j W(|x_i - x_j|)`` over an infinite square/cubic lattice of spacing ``kernel.h``
+    (incl. j = i): the mass ``rho0 / sum`` makes a lattice interior exactly ``rho0``."""
+    k = int(kernel.support / kernel.h) + 1
+    axes = [torch.arange(-k, k + 1, dtype=torch.float64) * kernel.h] * kernel.dim
+    x = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, kernel.dim)
+    return float(kernel.W(x.norm(dim=1)).sum())

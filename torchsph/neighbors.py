@@ -240,10 +240,12 @@ def _cell_list(pos, radius, batch, domain, *, sub: int = 2, max_candidates: int 
         total = int(per_particle[s:e].sum().item())
         if total == 0:
             continue
+        # 32-bit candidate indices where they fit: the candidate phase is bandwidth bound
+        itype = torch.int32 if max(n, total) < 2**31 else torch.long
         offsets = torch.cumsum(count_flat, 0) - count_flat
-        shift = (start.reshape(-1) - offsets).repeat_interleave(count_flat, output_size=total)
-        sorted_j = torch.arange(total, device=pos.device).add_(shift)
-        i = idx.repeat_interleave(per_particle[s:e], output_size=total)
+        shift = (start.reshape(-1) - offsets).to(itype).repeat_interleave(count_flat, output_size=total)
+        sorted_j = torch.arange(total, device=pos.device, dtype=itype).add_(shift)
+        i = idx.to(itype).repeat_interleave(per_particle[s:e], output_size=total)
         d2 = None
         for a in range(d):
             diff = x_i[a].index_select(0, i).sub_(x_s[a].index_select(0, sorted_j))
@@ -251,7 +253,7 @@ def _cell_list(pos, radius, batch, domain, *, sub: int = 2, max_candidates: int 
                 diff.sub_(torch.round(diff / size[a]).mul_(size[a]))
             d2 = diff.square_() if d2 is None else d2.add_(diff.square_())
         keep = (d2 < r2).nonzero().squeeze(1)
-        i = i.index_select(0, keep)
+        i = i.index_select(0, keep).long()
         j = grid.perm.index_select(0, sorted_j.index_select(0, keep))
         not_self = (i != j).nonzero().squeeze(1)
         i, j = i.index_select(0, not_self), j.index_select(0, not_self)

@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# Set up .venv (torch, torchsph with its test extra, torch-cluster) and run the test suite.
+#   bash scripts/test.sh                 # everything
+#   TORCHSPH_NO_CLUSTER=1 bash scripts/test.sh   # skip the optional torch-cluster build (~12 min once)
+#   bash scripts/test.sh -k neighbors    # extra arguments go to pytest
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/_venv.sh
+if [ "${TORCHSPH_NO_CLUSTER:-0}" != 1 ]; then
+    # torch-cluster imports torch while it builds, so it needs torch installed first and no
+    # build isolation; pip caches the wheel it builds.
+    "$VENV/bin/python" -c "import torch_cluster" 2>/dev/null \
+        || "$VENV/bin/pip" install --no-build-isolation "torch-cluster>=1.6"
+fi
+exec "$VENV/bin/python" -m pytest "$@"

@@ -1,0 +1,315 @@
+"""Parametric scenes of the paper (and a hydrostatic tank), in a registry.
+
+A scene is data: fluid and wall particle positions, the domain, the forces it turns on, whether
+pressures are clamped (free surface) and its default time step. ``make_scene(name, **params)``
+builds one; ``SCENES`` lists them with their parameters (``torchsph scenes`` prints it).
+Sizes are in metres; ``spacing`` is the particle spacing ``h`` (kernel support ``2h``).
+
+Initial states start near rest density: fluid lattices sit ``wall_gap = 1.1`` spacings from the
+wall particles (a gap of exactly one spacing starts the first fluid layer 6-15 % over-dense with
+one-layer walls, and blasts particles off the wall in the first step). The fluid mass is
+``m = rho0 / sum_j W_ij`` over the interior lattice, so the interior starts at exactly ``rho0``
+(the plain ``rho0 h^d`` is +0.086 % off in 2D, which would eat most of a 0.1 % DI tolerance in
+closed or periodic domains).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Dict, List, Optional, Tuple
+
+import torch
+
+from ._checks import check_choice, check_positive
+from .domain import Domain
+from .forces import Gravity
+from .geometry import block, box_walls, lattice, lattice_kernel_sum
+from .kernels import get_kernel
+from .state import BOUNDARY, FLUID, ParticleState
+
+G = 9.81
+
+
+@dataclass
+class Scene:
+    """A built scene: particles, domain, forces and time-step defaults (float64, CPU)."""
+
+    name: str
+    params: dict  # the parameters it was built with (defaults filled in)
+    spacing: float  # particle spacing h (m)
+    domain: Domain
+    fluid_pos: torch.Tensor  # [Nf, d]
+    fluid_vel: torch.Tensor  # [Nf, d]
+    boundary_pos: torch.Tensor  # [Nb, d]
+    forces: list  # force objects (forces.py); empty: no forces
+    clamp_pressure: bool  # free surface: p >= 0
+    dt: Optional[float] = None  # default fixed step (s), or
+    cfl: Optional[float] = None  # default CFL number lambda in dt = lambda h / v_max
+    dt_max: Optional[float] = None  # cap (and first step) of the CFL step (s)
+    on_exit: str = "error"  # a fluid particle leaving the domain: "error" or "remove"
+    rho0: float = 1000.0
+    kernel: str = "cubic_spline"
+
+    @property
+    def dim(self) -> int:
+        return int(self.fluid_pos.shape[1])
+
+    @property
+    def num_fluid(self) -> int:
+        return int(self.fluid_pos.shape[0])
+
+    @property
+    def num_boundary(self) -> int:
+        return int(self.boundary_pos.shape[0])
+
+    def fluid_mass(self) -> float:
+        """``rho0 / sum_j W_ij`` of the interior lattice (see the module docstring)."""
+        return self.rho0 / lattice_kernel_sum(get_kernel(self.kernel, self.dim, self.spacing))
+
+    def initial_state(self, dtype=torch.float64, device=None) -> ParticleState:
+        """The particle state: fluid first, then walls with Akinci pseudo-masses ``rho0 V_b``."""
+        from .neighbors import find_neighbors
+        from .ops import boundary_volume
+
+        kernel = get_kernel(self.kernel, self.dim, self.spacing)
+        nf, nb = self.num_fluid, self.num_boundary
+        mass_f = torch.full((nf,), self.fluid_mass(), dtype=torch.float64)
+        if nb:
+            wall_nbrs = find_neighbors(self.boundary_pos, kernel.support, domain=self.domain)
+            psi = self.rho0 * boundary_volume(wall_nbrs, kernel)
+        else:
+            psi = torch.empty(0, dtype=torch.float64)
+        kind = torch.cat([torch.full((nf,), FLUID, dtype=torch.int8), torch.full((nb,), BOUNDARY, dtype=torch.int8)])
+        state = ParticleState.create(
+            torch.cat([self.fluid_pos, self.boundary_pos]),
+            torch.cat([mass_f, psi]),
+            vel=torch.cat([self.fluid_vel, torch.zeros_like(self.boundary_pos)]),
+            kind=kind,
+            rho0=self.rho0,
+        )
+        return state.to(device=device, dtype=dtype)
+
+    def describe(self) -> str:
+        return (
+            f"{self.name} ({self.dim}D): {self.num_fluid} fluid + {self.num_boundary} wall particles, "
+            f"spacing {self.spacing:g} m"
+        )
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """A registered scene: its builder, parameter defaults and one-line docs per parameter."""
+
+    name: str
+    build: Callable[..., Scene]
+    defaults: Dict[str, object]
+    docs: Dict[str, str]
+    summary: str
+    dims: Tuple[int, ...]
+
+
+SCENES: Dict[str, SceneSpec] = {}
+
+
+def register_scene(name: str, summary: str, dims: Tuple[int, ...], **params: Tuple[object, str]):
+    """Register a builder ``f(**params) -> Scene``; each param is ``(default, description)``."""
+
+    def deco(fn):
+        SCENES[name] = SceneSpec(
+            name, fn, {k: v[0] for k, v in params.items()}, {k: v[1] for k, v in params.items()}, summary, dims
+        )
+        return fn
+
+    return deco
+
+
+def make_scene(name: str, **params) -> Scene:
+    """Build scene ``name``; unknown parameters are an error that lists the valid ones."""
+    check_choice("scene", name, SCENES)
+    spec = SCENES[name]
+    unknown = sorted(set(params) - set(spec.defaults))
+    if unknown:
+        raise ValueError(
+            f"unknown parameter(s) {', '.join(map(repr, unknown))} for scene {name!r}; "
+            f"valid parameters are: {', '.join(sorted(spec.defaults))}"
+        )
+    full = {**spec.defaults, **params}
+    for key, value in full.items():
+        default = spec.defaults[key]
+        if isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise ValueError(f"parameter {key!r} of scene {name!r} must be true or false, got {value!r}")
+        elif isinstance(default, (int, float)):
+            try:
+                full[key] = type(default)(value)
+            except (TypeError, ValueError):
+                raise ValueError(f"parameter {key!r} of scene {name!r} must be a number, got {value!r}") from None
+    check_positive("spacing", full["spacing"])
+    scene = spec.build(**full)
+    scene.params = full
+    if scene.num_fluid == 0:
+        raise ValueError(
+            f"scene {name!r} with spacing {full['spacing']:g} has no fluid particles: "
+            "the spacing is larger than the fluid region; use a smaller spacing"
+        )
+    return scene
+
+
+def describe_scenes() -> str:
+    """The registry as text: each scene, its summary and its parameters with defaults."""
+    lines = []
+    for name in sorted(SCENES):
+        spec = SCENES[name]
+        lines.append(f"{name}  [{'/'.join(f'{d}D' for d in spec.dims)}]  {spec.summary}")
+        for key in spec.defaults:
+            lines.append(f"    {key} = {spec.defaults[key]!r}: {spec.docs[key]}")
+    return "\n".join(lines)
+
+
+# -------------------------------------------------------------------------------- helpers
+
+
+def _count(length: float, spacing: float) -> int:
+    return max(0, int(round(length / spacing + 1e-9)))
+
+
+def _tank(name, params, dim, size, fluid_size, spacing, gap, closed, forces, **kw) -> Scene:
+    """A tank ``[0, size]`` with one-layer walls and a fluid block in the lower corner."""
+    lower = [0.0] * dim
+    open_faces = [] if closed else [(dim - 1, 1)]
+    walls = box_walls(lower, list(size), spacing, open_faces=open_faces)
+    counts = [_count(f, spacing) for f in fluid_size]
+    # the block must leave the same gap to the far walls as to the near ones
+    counts = [min(c, max(0, int(math.floor((s - 2 * gap * spacing) / spacing)) + 1)) for c, s in zip(counts, size)]
+    fluid = block([gap * spacing] * dim, counts, spacing)
+    margin = 4 * spacing
+    upper = [s + margin for s in size]
+    if not closed:
+        upper[-1] = size[-1] + max(size[-1], 1.0) * 2.0
+    domain = Domain([-margin] * dim, upper)
+    return Scene(
+        name=name,
+        params=params,
+        spacing=spacing,
+        domain=domain,
+        fluid_pos=fluid,
+        fluid_vel=torch.zeros_like(fluid),
+        boundary_pos=walls,
+        forces=forces,
+        clamp_pressure=True,
+        **kw,
+    )
+
+
+def _gravity(dim, g):
+    return [Gravity([0.0] * (dim - 1) + [-g])] if g != 0 else []
+
+
+def _wave_dt(spacing, height, g, cfl=0.4):
+    """A step cap from the gravity wave speed sqrt(g H), for flows that start at rest."""
+    return cfl * spacing / math.sqrt(max(g, 1e-12) * max(height, spacing))
+
+
+# --------------------------------------------------------------------------------- scenes
+
+
+@register_scene(
+    "shear_wave",
+    "2D periodic square, v_x = v0 sin(2 pi y / L), no gravity, no viscosity (paper 5.1)",
+    (2,),
+    L=(1.0, "side of the periodic square (m)"),
+    v0=(1.0, "velocity amplitude (m/s)"),
+    spacing=(0.02, "particle spacing h (m)"),
+    dt=(0.004, "fixed time step (s)"),
+)
+def _shear_wave(L, v0, spacing, dt):
+    n = _count(L, spacing)
+    if n < 4:
+        raise ValueError(f"shear_wave needs at least 4 particles per side: spacing {spacing:g} is too large for L = {L:g}")
+    h = L / n  # exact tiling of the period
+    pos = lattice([0.0, 0.0], [L, L], h)
+    vel = torch.zeros_like(pos)
+    vel[:, 0] = v0 * torch.sin(2 * math.pi * pos[:, 1] / L)
+    return Scene(
+        name="shear_wave",
+        params={},
+        spacing=h,
+        domain=Domain([0.0, 0.0], [L, L], periodic=[True, True]),
+        fluid_pos=pos,
+        fluid_vel=vel,
+        boundary_pos=torch.empty((0, 2), dtype=torch.float64),
+        forces=[],
+        clamp_pressure=False,
+        dt=dt,
+    )
+
+
+@register_scene(
+    "dam_break_2d",
+    "water column against the left wall of a tank, gravity (paper 5.2)",
+    (2,),
+    width=(0.6, "water column width (m)"),
+    height=(1.2, "water column height (m)"),
+    tank_length=(3.22, "tank length (m)"),
+    tank_height=(2.0, "tank wall height (m)"),
+    closed=(False, "put a lid on the tank"),
+    spacing=(0.02, "particle spacing h (m)"),
+    wall_gap=(1.1, "gap between walls and fluid, in spacings"),
+    g=(G, "gravity (m/s^2)"),
+    cfl=(0.4, "CFL number of the default adaptive step"),
+    remove_outside=(False, "remove particles that leave the domain instead of stopping"),
+)
+def _dam_break_2d(width, height, tank_length, tank_height, closed, spacing, wall_gap, g, cfl, remove_outside):
+    return _tank(
+        "dam_break_2d", {}, 2, (tank_length, tank_height), (width, height), spacing, wall_gap, closed,
+        _gravity(2, g), cfl=cfl, dt_max=_wave_dt(spacing, height, g),
+        on_exit="remove" if remove_outside else "error",
+    )
+
+
+@register_scene(
+    "corner_dam_3d",
+    "a cube of water in the corner of a closed 3 m box, gravity along -y (paper 5.3)",
+    (3,),
+    box=(3.0, "side of the closed box (m)"),
+    block=(3.0 ** (1.0 / 3.0), "side of the water cube (m); the paper's 3 m^3 by default"),
+    spacing=(0.1, "particle spacing h (m)"),
+    wall_gap=(1.1, "gap between walls and fluid, in spacings"),
+    g=(G, "gravity (m/s^2)"),
+    cfl=(0.4, "CFL number of the default adaptive step"),
+    dt=(0.0, "fixed time step (s); 0 for the adaptive CFL step"),
+)
+def _corner_dam_3d(box, block, spacing, wall_gap, g, cfl, dt):
+    walls_box = (box, box, box)
+    gravity = [Gravity([0.0, -g, 0.0])] if g != 0 else []
+    scene = _tank(
+        "corner_dam_3d", {}, 3, walls_box, (block, block, block), spacing, wall_gap, True, gravity,
+        cfl=None if dt > 0 else cfl, dt=dt if dt > 0 else None, dt_max=_wave_dt(spacing, block, g),
+    )
+    return scene
+
+
+@register_scene(
+    "hydrostatic",
+    "water at rest in an open tank under gravity",
+    (2, 3),
+    dim=(2, "2 or 3"),
+    depth=(0.5, "water depth (m)"),
+    width=(0.5, "tank and water width (m)"),
+    spacing=(0.05, "particle spacing h (m)"),
+    wall_gap=(1.1, "gap between walls and fluid, in spacings"),
+    g=(G, "gravity (m/s^2)"),
+    dt=(0.0, "fixed time step (s); 0: 0.4 h / sqrt(g depth)"),
+)
+def _hydrostatic(dim, depth, width, spacing, wall_gap, g, dt):
+    if dim not in (2, 3):
+        raise ValueError(f"parameter 'dim' of scene 'hydrostatic' must be 2 or 3, got {dim}")
+    inner = width + (2 * wall_gap - 1) * spacing  # the fluid fills the tank across
+    size = (inner,) * (dim - 1) + (depth * 1.5,)
+    fluid = (width,) * (dim - 1) + (depth,)
+    return _tank(
+        "hydrostatic", {}, dim, size, fluid, spacing, wall_gap, False, _gravity(dim, g),
+        dt=dt if dt > 0 else _wave_dt(spacing, depth, g),
+    )
