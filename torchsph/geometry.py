@@ -76,3 +76,34 @@ def lattice_kernel_sum(kernel) -> float:
     axes = [torch.arange(-k, k + 1, dtype=torch.float64) * kernel.h] * kernel.dim
     x = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, kernel.dim)
     return float(kernel.W(x.norm(dim=1)).sum())
+
+
+def rest_wall_gap(kernel, lo: float = 1.0, hi: float = 1.4) -> float:
+    """The fluid-to-wall gap (in spacings) at which the first fluid layer beside a flat one-layer
+    wall (Akinci volumes) has exactly the interior lattice density; found by bisection.
+
+    About 1.113 in 2D and 1.098 in 3D for the cubic spline: the first layer starts 0.7 % too
+    dense in 2D at the customary 1.1 and 7 % at 1.0.
+    """
+    d, h = kernel.dim, kernel.h
+    reach = int(kernel.support / h) + 2
+    ax = torch.arange(-reach, reach + 1, dtype=torch.float64) * h
+    wall = torch.stack(torch.meshgrid(*[ax] * (d - 1), indexing="ij"), -1).reshape(-1, d - 1)
+    wall = torch.cat([wall, torch.zeros(wall.shape[0], 1, dtype=torch.float64)], 1)
+    volume = 1.0 / float(kernel.W(wall.norm(dim=1)).sum())
+    lattice_sum = lattice_kernel_sum(kernel)
+    layers = torch.arange(0, reach + 1, dtype=torch.float64) * h
+
+    def excess(gap):
+        fluid = torch.stack(torch.meshgrid(*([ax] * (d - 1) + [gap * h + layers]), indexing="ij"), -1).reshape(-1, d)
+        x = torch.zeros(d, dtype=torch.float64)
+        x[-1] = gap * h
+        rho = float(kernel.W((fluid - x).norm(dim=1)).sum()) / lattice_sum
+        return rho + volume * float(kernel.W((wall - x).norm(dim=1)).sum()) - 1.0
+
+    if excess(lo) * excess(hi) > 0:
+        raise ValueError(f"no rest-density wall gap in [{lo}, {hi}] spacings for {kernel!r}")
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if excess(mid) > 0 else (lo, mid)
+    return 0.5 * (lo + hi)

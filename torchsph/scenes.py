@@ -5,9 +5,11 @@ pressures are clamped (free surface) and its default time step. ``make_scene(nam
 builds one; ``SCENES`` lists them with their parameters (``torchsph scenes`` prints it).
 Sizes are in metres; ``spacing`` is the particle spacing ``h`` (kernel support ``2h``).
 
-Initial states start near rest density: fluid lattices sit ``wall_gap = 1.1`` spacings from the
-wall particles (a gap of exactly one spacing starts the first fluid layer 6-15 % over-dense with
-one-layer walls, and blasts particles off the wall in the first step). The fluid mass is
+Initial states start near rest density: fluid lattices sit ``wall_gap`` spacings from the wall
+particles, by default the gap at which the first fluid layer beside a flat wall has exactly the
+interior density (1.112 in 2D, 1.098 in 3D; ``geometry.rest_wall_gap``). A gap of exactly one
+spacing starts that layer 6-7 % over-dense with one-layer walls (more at edges and corners) and
+blasts particles off the wall in the first step; the customary 1.1 is +0.7 % in 2D. The fluid mass is
 ``m = rho0 / sum_j W_ij`` over the interior lattice, so the interior starts at exactly ``rho0``
 (the plain ``rho0 h^d`` is +0.086 % off in 2D, which would eat most of a 0.1 % DI tolerance in
 closed or periodic domains).
@@ -25,11 +27,12 @@ import torch
 from ._checks import check_choice, check_positive
 from .domain import Domain
 from .forces import Gravity
-from .geometry import block, box_walls, lattice, lattice_kernel_sum
+from .geometry import block, box_walls, lattice, lattice_kernel_sum, rest_wall_gap
 from .kernels import get_kernel
 from .state import BOUNDARY, FLUID, ParticleState
 
 G = 9.81
+GAP_DOC = "gap between walls and fluid in spacings; 0: the rest-density gap (1.112 in 2D, 1.098 in 3D)"
 
 
 @dataclass
@@ -177,12 +180,13 @@ def _count(length: float, spacing: float) -> int:
 
 def _tank(name, params, dim, size, fluid_size, spacing, gap, closed, forces, **kw) -> Scene:
     """A tank ``[0, size]`` with one-layer walls and a fluid block in the lower corner."""
+    gap = _resolve_gap(gap, dim, spacing)
     lower = [0.0] * dim
     open_faces = [] if closed else [(dim - 1, 1)]
     walls = box_walls(lower, list(size), spacing, open_faces=open_faces)
     counts = [_count(f, spacing) for f in fluid_size]
     # the block must leave the same gap to the far walls as to the near ones
-    counts = [min(c, max(0, int(math.floor((s - 2 * gap * spacing) / spacing)) + 1)) for c, s in zip(counts, size)]
+    counts = [min(c, max(0, int(math.floor((s - 2 * gap * spacing) / spacing + 1e-9)) + 1)) for c, s in zip(counts, size)]
     fluid = block([gap * spacing] * dim, counts, spacing)
     margin = 4 * spacing
     upper = [s + margin for s in size]
@@ -201,6 +205,10 @@ def _tank(name, params, dim, size, fluid_size, spacing, gap, closed, forces, **k
         clamp_pressure=True,
         **kw,
     )
+
+
+def _resolve_gap(gap, dim, spacing, kernel="cubic_spline"):
+    return gap if gap > 0 else rest_wall_gap(get_kernel(kernel, dim, spacing))
 
 
 def _gravity(dim, g):
@@ -256,7 +264,7 @@ def _shear_wave(L, v0, spacing, dt):
     tank_height=(2.0, "tank wall height (m)"),
     closed=(False, "put a lid on the tank"),
     spacing=(0.02, "particle spacing h (m)"),
-    wall_gap=(1.1, "gap between walls and fluid, in spacings"),
+    wall_gap=(0.0, GAP_DOC),
     g=(G, "gravity (m/s^2)"),
     cfl=(0.4, "CFL number of the default adaptive step"),
     remove_outside=(False, "remove particles that leave the domain instead of stopping"),
@@ -276,7 +284,7 @@ def _dam_break_2d(width, height, tank_length, tank_height, closed, spacing, wall
     box=(3.0, "side of the closed box (m)"),
     block=(3.0 ** (1.0 / 3.0), "side of the water cube (m); the paper's 3 m^3 by default"),
     spacing=(0.1, "particle spacing h (m)"),
-    wall_gap=(1.1, "gap between walls and fluid, in spacings"),
+    wall_gap=(0.0, GAP_DOC),
     g=(G, "gravity (m/s^2)"),
     cfl=(0.4, "CFL number of the default adaptive step"),
     dt=(0.0, "fixed time step (s); 0 for the adaptive CFL step"),
@@ -299,13 +307,14 @@ def _corner_dam_3d(box, block, spacing, wall_gap, g, cfl, dt):
     depth=(0.5, "water depth (m)"),
     width=(0.5, "tank and water width (m)"),
     spacing=(0.05, "particle spacing h (m)"),
-    wall_gap=(1.1, "gap between walls and fluid, in spacings"),
+    wall_gap=(0.0, GAP_DOC),
     g=(G, "gravity (m/s^2)"),
     dt=(0.0, "fixed time step (s); 0: 0.4 h / sqrt(g depth)"),
 )
 def _hydrostatic(dim, depth, width, spacing, wall_gap, g, dt):
     if dim not in (2, 3):
         raise ValueError(f"parameter 'dim' of scene 'hydrostatic' must be 2 or 3, got {dim}")
+    wall_gap = _resolve_gap(wall_gap, dim, spacing)
     inner = width + (2 * wall_gap - 1) * spacing  # the fluid fills the tank across
     size = (inner,) * (dim - 1) + (depth * 1.5,)
     fluid = (width,) * (dim - 1) + (depth,)
