@@ -1,0 +1,427 @@
+import math
+
+import pytest
+import torch
+
+from torchsph import find_neighbors, get_kernel, ops
+from torchsph.iisph import IISPHOperator
+from torchsph.jacobi import JacobiSettings, relaxed_jacobi
+from torchsph.scenes import SCENES, make_scene
+from torchsph.simulation import Simulation, SolverConfig
+from torchsph.source_terms import SOURCE_TERMS
+
+# The paper's VD tolerance read literally (1 % density change per step) lets a resting column
+# sink (see docs/solver.md); tests of VD-based sources at rest use a tight one.
+TIGHT_VD = {"tol_vd": 1e-4}
+
+
+# ------------------------------------------------------------------------------ Jacobi core
+
+
+def test_jacobi_matches_direct_solve_per_scene():
+    g = torch.Generator().manual_seed(0)
+    n = 40
+    blocks = []
+    for dominance in (4.0, 1.3):  # scene 1 converges much more slowly
+        M = torch.rand(n, n, generator=g, dtype=torch.float64) * 0.1
+        M = (M + M.T) / 2
+        M.fill_diagonal_(0)
+        M += torch.diag(M.abs().sum(1) * dominance)
+        blocks.append(-M)  # IISPH's a_ii are negative
+    A = torch.block_diag(*blocks)
+    rhs = torch.randn(2 * n, generator=g, dtype=torch.float64)
+    batch = torch.arange(2).repeat_interleave(n)
+    p, info = relaxed_jacobi(
+        lambda x: A @ x, A.diag(), rhs, torch.zeros(2 * n, dtype=torch.float64),
+        JacobiSettings(tol=1e-10, min_iter=0, max_iter=5000), mask=torch.ones(2 * n, dtype=torch.bool),
+        batch=batch, num_scenes=2,
+    )
+    torch.testing.assert_close(p, torch.linalg.solve(A, rhs), atol=1e-8, rtol=1e-8)
+    assert info.converged.all()
+    assert info.iterations[1] > info.iterations[0] > 0
+    # the reported residual is that of the returned p
+    r = (rhs - A @ p).abs()
+    torch.testing.assert_close(info.residual, torch.stack([r[:n].mean(), r[n:].mean()]))
+
+
+def test_jacobi_min_max_iterations_and_frozen_scenes():
+    A = -torch.eye(6, dtype=torch.float64) * 2
+    rhs = torch.ones(6, dtype=torch.float64)
+    batch = torch.tensor([0, 0, 0, 1, 1, 1])
+    mask = torch.ones(6, dtype=torch.bool)
+    p0 = torch.zeros(6, dtype=torch.float64)
+    _, info = relaxed_jacobi(lambda x: A @ x, A.diag(), rhs, p0, JacobiSettings(tol=1.0, min_iter=3), mask=mask,
+                             batch=batch, num_scenes=2)
+    assert info.iterations.tolist() == [3, 3]  # converged from the start, min_iter still runs
+    _, info = relaxed_jacobi(lambda x: A @ x, A.diag(), rhs, p0, JacobiSettings(tol=1e-30, max_iter=7), mask=mask,
+                             batch=batch, num_scenes=2)
+    assert info.iterations.tolist() == [7, 7] and not info.converged.any()
+
+
+def test_jacobi_clamping():
+    """Clamped rows stay >= 0; a clamped row at 0 that asks for a negative value counts as 0 error."""
+    A = -torch.eye(2, dtype=torch.float64)
+    rhs = torch.tensor([-1.0, 1.0], dtype=torch.float64)  # row 1 wants p = -1
+    p, info = relaxed_jacobi(
+        lambda x: A @ x, A.diag(), rhs, torch.zeros(2, dtype=torch.float64), JacobiSettings(tol=1e-8, max_iter=200),
+        mask=torch.ones(2, dtype=torch.bool), batch=torch.zeros(2, dtype=torch.long), num_scenes=1,
+        clamp=torch.ones(2, dtype=torch.bool),
+    )
+    assert p[1] == 0 and p[0] == pytest.approx(1.0, abs=1e-7) and info.converged.all()
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(tol=0.0), "tolerance must be > 0"),
+    (dict(tol=1e-3, omega=1.5), "omega must be in"),
+    (dict(tol=1e-3, min_iter=5, max_iter=2), "min_iter <= max_iter"),
+])
+def test_jacobi_settings_validation(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        JacobiSettings(**kwargs)
+
+
+# ------------------------------------------------------------------------------ operator
+
+
+def operator_setup(dt=0.004):
+    scene = make_scene("hydrostatic", dim=2, spacing=0.1, depth=0.4, width=0.4)
+    st = scene.initial_state()
+    k = get_kernel("cubic_spline", 2, scene.spacing)
+    nb = find_neighbors(st.pos, k.support)
+    nb = nb.select(st.fluid[nb.i])
+    rho = torch.where(st.fluid, ops.density(nb, st.mass, k), torch.full((st.num_particles,), 1000.0, dtype=torch.float64))
+    op = IISPHOperator(nb, st.mass, rho, ops.kernel_gradients(nb, k), st.fluid, dt)
+    return scene, st, k, nb, rho, op
+
+
+def test_operator_diagonal_is_the_matrix_diagonal():
+    _, st, _, _, _, op = operator_setup()
+    n = st.num_particles
+    A = torch.stack([op.apply(torch.eye(n, dtype=torch.float64)[c]) for c in range(n)], 1)
+    f = st.fluid
+    torch.testing.assert_close(op.diag[f], A.diag()[f], rtol=1e-12, atol=0)
+    assert (op.diag[f] < 0).all()
+
+
+def test_operator_is_the_density_change_of_the_pressure_motion():
+    """(A p)_i = the change of the SPH density sum when the fluid moves by dt^2 a^p(p) (to first order)."""
+    _, st, k, nb, rho, op = operator_setup()
+    g = torch.Generator().manual_seed(3)
+    p = torch.rand(st.num_particles, generator=g, dtype=torch.float64) * 50 * st.fluid
+    shift = op.dt**2 * op.acceleration(p)
+    eps = 1e-3
+
+    def rho_at(x):  # density sum on the fixed pair list (no pair crosses the support at this scale)
+        r = x[nb.i] - x[nb.j]
+        return st.mass * k.W0() + ops.scatter_sum(st.mass[nb.j] * k.W(r.norm(dim=1)), nb.i, nb.num_nodes)
+
+    fd = (rho_at(st.pos + eps * shift) - rho_at(st.pos - eps * shift)) / (2 * eps)
+    f = st.fluid
+    torch.testing.assert_close(op.apply(p)[f], fd[f], rtol=1e-6, atol=1e-9)
+
+
+# ------------------------------------------------------------------------------ source terms
+
+
+def dam_state(source, steps=30, **solver):
+    sim = Simulation(make_scene("dam_break_2d", spacing=0.05), source=source, dt=0.004, solver=solver)
+    for _ in range(steps):
+        sim.step()
+    return sim
+
+
+def independent_residual(sim, before, rhs_of):
+    """Recompute a solve's error measure from the step's result, with ops, not the solver."""
+    st0 = before
+    k = sim.kernel
+    nb = find_neighbors(st0.pos, k.support)
+    nb = nb.select(st0.fluid[nb.i])
+    rho = ops.density(nb, st0.mass, k)
+    gw = ops.kernel_gradients(nb, k)
+    rate = ops.density_rate(nb, st0.mass, sim.state.vel * st0.fluid.unsqueeze(1), gw)
+    r = rhs_of(rho, rate)
+    clamped = (sim.state.p == 0) & (r > 0)
+    err = torch.where(clamped | ~st0.fluid, torch.zeros_like(r), r.abs())
+    return float(err.sum() / st0.fluid.sum() / sim.rho0)
+
+
+def test_di_step_meets_tolerance():
+    sim = dam_state("DI")
+    before = sim.state.clone()
+    info = sim.step()
+    dt = info.dt
+    err = independent_residual(sim, before, lambda rho, rate: 1000.0 - (rho + dt * rate))
+    assert info.residual["DI"][0] <= 1e-3
+    assert err == pytest.approx(info.residual["DI"][0], rel=1e-6)
+    assert err <= 1e-3
+
+
+def test_vd_step_meets_tolerance():
+    sim = dam_state("VD", tol_vd=1e-3)
+    before = sim.state.clone()
+    info = sim.step()
+    dt = info.dt
+    err = independent_residual(sim, before, lambda rho, rate: -dt * rate)
+    assert err == pytest.approx(info.residual["VD"][0], rel=1e-6)
+    assert err <= 1e-3
+
+
+def test_vdps_changes_the_vd_velocity_only_by_resampling():
+    """From one state, VD+PS moves like VD, then shifts positions by dt^2 a^p(p_PS) and resamples
+    v' there with the velocity gradient of v': v = v' + (grad v') (x - x**)."""
+    base = dam_state("VD+PS", steps=20)
+    vd = Simulation(make_scene("dam_break_2d", spacing=0.05), source="VD", dt=0.004)
+    vd.state, vd.warm = base.state.clone(), {"VD": base.warm["VD"].clone()}
+    start = base.state.clone()
+    base.step()
+    vd.step()
+    f = start.fluid
+    shift = (base.state.pos - vd.state.pos)[f]
+    assert shift.abs().max() > 0  # the PS solve did shift
+    assert shift.norm(dim=1).max() < 0.5 * base.spacing
+    k = base.kernel
+    nb = find_neighbors(start.pos, k.support)
+    nb = nb.select(f[nb.i] & f[nb.j])
+    rho = torch.where(f, ops.density(find_neighbors(start.pos, k.support), start.mass, k), torch.ones_like(start.rho))
+    grad = ops.velocity_gradient(nb, start.mass, rho, vd.state.vel, ops.kernel_gradients(nb, k))[f]
+    expected = vd.state.vel[f] + torch.bmm(grad, shift.unsqueeze(2)).squeeze(2)
+    torch.testing.assert_close(base.state.vel[f], expected, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(base.state.p, vd.state.p)  # reported pressure: the VD pressure
+
+
+@pytest.mark.parametrize("source", sorted(SOURCE_TERMS))
+def test_fluid_at_rest_stays_at_rest(source):
+    """A 2D tank at rest, 300 steps (0.6 s): no net flow, particles stay put within a spacing,
+    and the time-averaged interior pressure is hydrostatic. The particle velocities jitter
+    (about 0.1 m/s, vmax 0.14-0.26 m/s here): SPlisHSPlasH's IISPH on the same tank shows the
+    same (vmax 0.24-0.28 m/s over 0.1-2 s, docs/solver.md)."""
+    scene = make_scene("hydrostatic", dim=2, spacing=0.05)
+    sim = Simulation(scene, source=source, dt=0.002, solver=TIGHT_VD)
+    x0 = sim.state.pos[sim.state.fluid].clone()
+    steps, p_sum = 300, 0.0
+    for k in range(steps):
+        info = sim.step()
+        if k >= steps // 2:
+            p_sum = p_sum + sim.state.p[sim.state.fluid]
+    st = sim.state
+    f = st.fluid
+    m = st.mass[f]
+    com_speed = ((m[:, None] * st.vel[f]).sum(0) / m.sum()).norm().item()
+    assert com_speed < 0.05  # 2 % of sqrt(g depth)
+    assert info.vmax[0] < 0.35
+    rms = ((st.pos[f] - x0) ** 2).sum(1).mean().sqrt().item()
+    assert rms < 0.75 * scene.spacing
+    if source == "VD":  # no density-invariance solve: volume drifts (paper section 3), downward
+        assert 0.9 < info.volume_ratio[0] < 1.0
+    else:
+        assert abs(info.volume_ratio[0] - 1) < 5e-3
+    # hydrostatic pressure in the interior (away from walls and the surface)
+    p_mean = p_sum / (steps - steps // 2)
+    h = scene.spacing
+    depth = (x0[:, 1].max() + 0.5 * h) - x0[:, 1]
+    lo, hi = x0.min(0).values, x0.max(0).values
+    interior = (x0[:, 0] - lo[0] > 1.5 * h) & (hi[0] - x0[:, 0] > 1.5 * h) & (x0[:, 1] - lo[1] > 1.5 * h)
+    sel = interior & (depth > 0.3 * depth.max())
+    ratio = p_mean[sel] / (1000.0 * 9.81 * depth[sel])
+    assert abs(ratio.mean().item() - 1.0) < 0.08
+    assert (ratio > 0.6).all() and (ratio < 1.5).all()
+
+
+@pytest.mark.parametrize("source", sorted(SOURCE_TERMS))
+def test_resting_3d_tank(source):
+    scene = make_scene("hydrostatic", dim=3, spacing=0.1, depth=0.6, width=0.6)
+    sim = Simulation(scene, source=source, dt=0.004, solver=TIGHT_VD)
+    for _ in range(40):
+        info = sim.step()
+    st = sim.state
+    f = st.fluid
+    com = ((st.mass[f, None] * st.vel[f]).sum(0) / st.mass[f].sum()).norm().item()
+    assert com < 0.06 and info.vmax[0] < 0.6 and math.isfinite(info.ekin[0])
+
+
+@pytest.mark.parametrize("source", sorted(SOURCE_TERMS))
+def test_shear_wave_conserves_momentum(source):
+    sim = Simulation(make_scene("shear_wave", spacing=0.05), source=source, dt=0.01)
+    st = sim.state
+    mom0 = (st.mass[:, None] * st.vel).sum(0)
+    for _ in range(20):
+        info = sim.step()
+    mom = (sim.state.mass[:, None] * sim.state.vel).sum(0)
+    scale = (sim.state.mass[:, None] * sim.state.vel.abs()).sum()
+    assert (mom - mom0).abs().max() < 1e-12 * scale
+    assert sim.state.pos.min() >= 0 and sim.state.pos.max() < 1.0  # wrapped into the period
+    assert info.ekin[0] > 0
+
+
+@pytest.mark.parametrize("source", sorted(SOURCE_TERMS))
+def test_batch_equals_scenes_alone(source):
+    a = make_scene("shear_wave", spacing=0.1, v0=1.0)
+    b = make_scene("shear_wave", spacing=0.1, v0=0.5)
+    together = Simulation([a, b], source=source, dt=0.01)
+    alone = [Simulation(s, source=source, dt=0.01) for s in (a, b)]
+    for _ in range(10):
+        info = together.step()
+        single = [s.step() for s in alone]
+    parts = together.state.split()
+    for k in range(2):
+        # equal up to round-off (the batched scatter sums in another order)
+        torch.testing.assert_close(parts[k].pos, alone[k].state.pos, rtol=0, atol=1e-10)
+        torch.testing.assert_close(parts[k].vel, alone[k].state.vel, rtol=0, atol=1e-10)
+        for name in info.iterations:
+            assert info.iterations[name][k] == single[k].iterations[name][0]
+    assert info.ekin[0] == pytest.approx(4 * info.ekin[1], rel=0.05)
+
+
+def test_batch_of_different_walled_scenes():
+    """Two tanks of different size in one batch: each sees its own walls only."""
+    a = make_scene("hydrostatic", dim=2, spacing=0.1, depth=0.4, width=0.4)
+    b = make_scene("dam_break_2d", spacing=0.1)
+    together = Simulation([a, b], source="DI", dt=0.005)
+    alone = [Simulation(s, source="DI", dt=0.005) for s in (a, b)]
+    for _ in range(10):
+        together.step()
+        for s in alone:
+            s.step()
+    for part, sim in zip(together.state.split(), alone):
+        torch.testing.assert_close(part.pos, sim.state.pos, rtol=0, atol=1e-10)
+
+
+# ------------------------------------------------------------------------------ scenes
+
+
+SCENE_CASES = [
+    ("shear_wave", dict(spacing=0.1)),
+    ("dam_break_2d", dict(spacing=0.1)),
+    ("dam_break_2d", dict(spacing=0.1, closed=True)),
+    ("corner_dam_3d", dict(spacing=0.25)),
+    ("hydrostatic", dict(dim=2, spacing=0.1)),
+    ("hydrostatic", dict(dim=3, spacing=0.15)),
+]
+
+
+def test_every_registered_scene_is_tested():
+    assert {name for name, _ in SCENE_CASES} == set(SCENES)
+
+
+@pytest.mark.parametrize("name,params", SCENE_CASES)
+@pytest.mark.parametrize("source", sorted(SOURCE_TERMS))
+def test_scene_steps_without_nan(name, params, source):
+    scene = make_scene(name, **params)
+    assert scene.dim in SCENES[name].dims
+    sim = Simulation(scene, source=source)
+    for _ in range(5):
+        info = sim.step()
+    assert torch.isfinite(sim.state.pos).all() and torch.isfinite(sim.state.vel).all()
+    assert set(info.iterations) == set(SOURCE_TERMS[source].solves)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_float32_and_float64(dtype):
+    sim = Simulation(make_scene("dam_break_2d", spacing=0.1), source="VD+PS", dtype=dtype)
+    for _ in range(5):
+        sim.step()
+    assert sim.state.pos.dtype == dtype and torch.isfinite(sim.state.pos).all()
+
+
+def test_initial_density_near_rest():
+    """The scenes start near rest density (no start-up blast from the walls)."""
+    for name, params in [("dam_break_2d", dict(spacing=0.05)), ("corner_dam_3d", dict(spacing=0.2))]:
+        sim = Simulation(make_scene(name, **params), source="DI")
+        info = sim.step()
+        assert info.density_max[0] < 1.01, name
+        assert info.density_error_avg[0] < 1e-3, name
+
+
+def test_scene_geometry():
+    s = make_scene("dam_break_2d", spacing=0.02)
+    assert s.num_fluid == 30 * 60
+    x = s.fluid_pos
+    assert x[:, 0].max() - x[:, 0].min() == pytest.approx(0.6 - 0.02)
+    assert s.boundary_pos[:, 0].max() == pytest.approx(3.22)
+    assert s.boundary_pos[:, 1].max() == pytest.approx(2.0)
+    assert not s.domain.any_periodic and s.clamp_pressure
+    c = make_scene("corner_dam_3d", spacing=0.1)
+    assert c.num_fluid == 14**3 and c.boundary_pos.max() == pytest.approx(3.0)
+    w = make_scene("shear_wave", spacing=0.02)
+    assert w.num_fluid == 2500 and w.domain.periodic == (True, True) and not w.forces
+    assert w.fluid_vel[:, 0].max() == pytest.approx(1.0, abs=1e-2)
+
+
+def test_cfl_time_step():
+    sim = Simulation(make_scene("shear_wave", spacing=0.05), cfl=0.3, dt_max=0.1)
+    vmax = sim.state.vel.norm(dim=1).max().item()
+    assert sim.time_step() == pytest.approx(0.3 * sim.spacing / vmax)
+    assert Simulation(make_scene("shear_wave", spacing=0.05, v0=1e-6), cfl=0.3, dt_max=0.01).time_step() == 0.01
+
+
+def test_run_lands_on_t_end():
+    sim = Simulation(make_scene("shear_wave", spacing=0.1), dt=0.03)
+    infos = sim.run(0.1)
+    assert sim.t == pytest.approx(0.1) and len(infos) == 4 and infos[-1].dt == pytest.approx(0.01)
+
+
+# ------------------------------------------------------------------------------ bad input
+
+
+def test_unknown_names():
+    with pytest.raises(ValueError, match="unknown source term 'PCISPH'.*'DI'.*'VD'.*'VD\\+PS'"):
+        Simulation(make_scene("shear_wave", spacing=0.1), source="PCISPH")
+    with pytest.raises(ValueError, match="unknown scene 'dambreak'.*'dam_break_2d'"):
+        make_scene("dambreak")
+    with pytest.raises(ValueError, match="unknown parameter\\(s\\) 'hieght' for scene 'dam_break_2d'.*height"):
+        make_scene("dam_break_2d", hieght=1.0)
+    with pytest.raises(ValueError, match="unknown solver setting\\(s\\) 'tol'.*tol_di"):
+        Simulation(make_scene("shear_wave", spacing=0.1), solver={"tol": 1e-3})
+
+
+@pytest.mark.parametrize("dt", [0.0, -0.01, float("nan")])
+def test_bad_dt(dt):
+    with pytest.raises(ValueError, match="dt must be a finite number > 0"):
+        Simulation(make_scene("shear_wave", spacing=0.1), dt=dt)
+
+
+def test_bad_time_step_choice():
+    with pytest.raises(ValueError, match="either dt .* or cfl"):
+        Simulation(make_scene("shear_wave", spacing=0.1), dt=0.01, cfl=0.4)
+
+
+def test_spacing_without_particles():
+    with pytest.raises(ValueError, match="no fluid particles.*smaller spacing"):
+        make_scene("dam_break_2d", spacing=2.0)
+    with pytest.raises(ValueError, match="spacing must be"):
+        make_scene("dam_break_2d", spacing=-0.1)
+    with pytest.raises(ValueError, match="must be a number"):
+        make_scene("dam_break_2d", spacing="fine")
+
+
+def test_nan_state_is_reported():
+    sim = Simulation(make_scene("shear_wave", spacing=0.1))
+    sim.state.vel[3, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN or Inf at t = 0 s.*reduce dt"):
+        sim.step()
+
+
+def test_incompatible_batch():
+    with pytest.raises(ValueError, match="must share spacing"):
+        Simulation([make_scene("shear_wave", spacing=0.1), make_scene("shear_wave", spacing=0.05)])
+    with pytest.raises(ValueError, match="must share dim"):
+        Simulation([make_scene("shear_wave", spacing=0.1), make_scene("corner_dam_3d", spacing=0.1)])
+
+
+def test_particle_leaving_the_domain():
+    scene = make_scene("dam_break_2d", spacing=0.1)
+    sim = Simulation(scene, dt=0.001)
+    sim.state.pos[0] = torch.tensor([-5.0, 0.5], dtype=torch.float64)  # far beyond the left wall
+    with pytest.raises(ValueError, match="fluid particle 0 of scene 0 \\(dam_break_2d\\) left the domain.*t = 0.001 s \\(step 1\\).*remove_outside"):
+        sim.step()
+    removing = Simulation(make_scene("dam_break_2d", spacing=0.1, remove_outside=True), dt=0.001)
+    n = removing.state.num_particles
+    removing.state.pos[0] = torch.tensor([-5.0, 0.5], dtype=torch.float64)
+    info = removing.step()
+    assert removing.state.num_particles == n - 1 and info.num_fluid[0] == scene.num_fluid - 1
+    removing.step()
+
+
+def test_solver_config_from_dict():
+    c = SolverConfig.from_dict({"tol_di": 5e-4, "max_iter": 50})
+    assert c.tol_di == 5e-4 and c.settings("DI").max_iter == 50 and c.settings("VD").tol == 1e-2
