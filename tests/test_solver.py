@@ -269,7 +269,7 @@ def test_batch_equals_scenes_alone(source):
         torch.testing.assert_close(parts[k].vel, alone[k].state.vel, rtol=0, atol=1e-10)
         for name in info.iterations:
             assert info.iterations[name][k] == single[k].iterations[name][0]
-    assert info.ekin[0] == pytest.approx(4 * info.ekin[1], rel=0.05)
+        assert info.ekin[k] == pytest.approx(single[k].ekin[0], rel=1e-9)
 
 
 def test_batch_of_different_walled_scenes():
