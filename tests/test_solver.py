@@ -10,8 +10,7 @@ from torchsph.scenes import SCENES, make_scene
 from torchsph.simulation import Simulation, SolverConfig
 from torchsph.source_terms import SOURCE_TERMS
 
-# The paper's VD tolerance read literally (1 % density change per step) lets a resting column
-# sink (see docs/solver.md); tests of VD-based sources at rest use a tight one.
+# The default VD tolerance, stated here so that the rest tests do not change with the default.
 TIGHT_VD = {"tol_vd": 1e-4}
 
 
@@ -157,13 +156,13 @@ def test_di_step_meets_tolerance():
 
 
 def test_vd_step_meets_tolerance():
-    sim = dam_state("VD", tol_vd=1e-3)
+    sim = dam_state("VD")
     before = sim.state.clone()
     info = sim.step()
     dt = info.dt
     err = independent_residual(sim, before, lambda rho, rate: -dt * rate)
     assert err == pytest.approx(info.residual["VD"][0], rel=1e-6)
-    assert err <= 1e-3
+    assert err <= 1e-4
 
 
 def test_vdps_changes_the_vd_velocity_only_by_resampling():
@@ -424,4 +423,5 @@ def test_particle_leaving_the_domain():
 
 def test_solver_config_from_dict():
     c = SolverConfig.from_dict({"tol_di": 5e-4, "max_iter": 50})
-    assert c.tol_di == 5e-4 and c.settings("DI").max_iter == 50 and c.settings("VD").tol == 1e-2
+    assert c.tol_di == 5e-4 and c.settings("DI").max_iter == 50 and c.settings("VD").tol == 1e-4
+    assert c.settings("PS").tol == 1e-3

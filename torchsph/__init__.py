@@ -7,9 +7,22 @@ from .domain import Domain
 from .kernels import KERNELS, CubicSpline, Kernel, WendlandC2, get_kernel, register_kernel
 from .neighbors import BACKENDS, Neighbors, find_neighbors, torch_cluster_available
 from .state import BOUNDARY, FLUID, ParticleState
+from .forces import FORCES, Gravity
+from .scenes import SCENES, Scene, make_scene
+from .source_terms import SOURCE_TERMS
+from .simulation import Simulation, SolverConfig, StepInfo
 
 __all__ = [
     "BACKENDS",
+    "FORCES",
+    "Gravity",
+    "SCENES",
+    "SOURCE_TERMS",
+    "Scene",
+    "Simulation",
+    "SolverConfig",
+    "StepInfo",
+    "make_scene",
     "BOUNDARY",
     "CubicSpline",
     "Domain",

@@ -31,7 +31,7 @@ class SolverConfig:
     particles of ``|s_i - (A p)_i| / rho0`` (a per-step density error, dimensionless)."""
 
     tol_di: float = 1e-3  # DI: mean density error 0.1 % (paper section 4)
-    tol_vd: float = 1e-2  # VD (and the VD part of VD+PS): the paper's "0.01", read literally
+    tol_vd: float = 1e-4  # VD (and the VD part of VD+PS): the paper's "0.01" read as percent (docs/solver.md)
     tol_ps: float = 1e-3  # PS solve of VD+PS: 0.1 %
     omega: float = 0.5  # relaxed Jacobi factor (paper section 4)
     min_iter: int = 2  # iterations always run (SPlisHSPlasH's default)

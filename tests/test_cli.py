@@ -1,0 +1,83 @@
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from torchsph.cli import main
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_run_writes_valid_files(tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = main(["run", "dam_break_2d", "--spacing", "0.1", "--t-end", "0.05", "--dt", "0.01", "--frame-dt", "0.02",
+               "--source", "VD+PS", "--set", "closed=true", "--set", "solver.tol_di=5e-4", "--out", str(out), "--quiet"])
+    assert rc == 0
+    assert str(out) in capsys.readouterr().out
+    lines = [json.loads(x) for x in (out / "stats.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == [1, 2, 3, 4, 5]
+    for key in ("t", "dt", "iterations", "residual", "density_error_avg", "density_max", "volume_ratio", "ekin", "vmax", "ms"):
+        assert key in lines[0]
+    assert set(lines[0]["iterations"]) == {"VD", "PS"} and set(lines[0]["ms"]) >= {"neighbors", "forces", "pressure", "total"}
+    assert lines[-1]["t"] == pytest.approx(0.05)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "finished" and summary["steps"] == 5 and summary["source"] == "VD+PS"
+    assert summary["params"]["closed"] is True and summary["solver"]["tol_di"] == 5e-4
+    assert summary["iterations_total"]["VD"] == sum(x["iterations"]["VD"] for x in lines)
+    for key in ("num_fluid", "num_boundary", "wall_s", "ms_per_step", "ms_per_pressure_solve", "iterations_mean",
+                "volume_ratio_final", "device", "dtype", "versions"):
+        assert key in summary
+    traj = np.load(out / "trajectory.npz")
+    np.testing.assert_allclose(traj["t"], [0.0, 0.02, 0.04, 0.05], atol=1e-9)
+    n = summary["num_fluid"]
+    assert traj["pos"].shape == (4, n, 2) and traj["vel"].shape == (4, n, 2)
+    assert traj["rho"].shape == (4, n) and traj["p"].shape == (4, n)
+    assert traj["boundary_pos"].shape == (summary["num_boundary"], 2) and traj["box"].shape == (2, 2)
+    assert float(traj["spacing"]) == pytest.approx(0.1)
+
+
+def test_run_that_fails_keeps_its_output(tmp_path, capsys):
+    """A blow-up stops the run with a clear message; stats, summary and frames so far are kept."""
+    out = tmp_path / "run"
+    rc = main(["run", "dam_break_2d", "--spacing", "0.1", "--t-end", "1", "--dt", "0.2", "--frame-dt", "0.2",
+               "--set", "solver.max_iter=2", "--out", str(out), "--quiet"])
+    assert rc == 1
+    err = capsys.readouterr().err
+    assert "the run stopped" in err and "reduce dt" in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "error" and summary["error"]
+    assert (out / "trajectory.npz").exists()
+
+
+@pytest.mark.parametrize("args,match", [
+    (["run", "nope", "--t-end", "1", "--out", "x"], "unknown scene 'nope'"),
+    (["run", "shear_wave", "--t-end", "1", "--out", "x", "--source", "XX"], "unknown source term 'XX'"),
+    (["run", "shear_wave", "--t-end", "1", "--out", "x", "--set", "LL=2"], "unknown parameter"),
+    (["run", "shear_wave", "--t-end", "1", "--out", "x", "--set", "L"], "--set expects key=value"),
+    (["run", "shear_wave", "--t-end", "1", "--out", "x", "--dt", "-1"], "dt must be"),
+    (["run", "shear_wave", "--t-end", "1", "--out", "x", "--device", "cuda:7"], "no CUDA device|cuda"),
+])
+def test_bad_arguments(args, match, capsys, tmp_path, monkeypatch):
+    import torch
+
+    if "cuda:7" in args and torch.cuda.is_available():
+        pytest.skip("a CUDA device is present")
+    monkeypatch.chdir(tmp_path)
+    assert main(args) == 2
+    assert pytest.importorskip("re").search(match, capsys.readouterr().err)
+
+
+def test_scenes_lists_registry(capsys):
+    assert main(["scenes"]) == 0
+    text = capsys.readouterr().out
+    for name in ("shear_wave", "dam_break_2d", "corner_dam_3d", "hydrostatic"):
+        assert name in text
+    assert "spacing = 0.02" in text
+
+
+def test_module_entry_point(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "torchsph", "scenes"], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0 and "dam_break_2d" in out.stdout

@@ -1,0 +1,101 @@
+"""Command line: ``torchsph run SCENE ...`` and ``torchsph scenes``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+
+import torch
+
+
+def _parse_sets(items):
+    """``key=value`` pairs; values are JSON where they parse (numbers, true/false), else strings."""
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ValueError(f"--set expects key=value, got {item!r}")
+        key, value = item.split("=", 1)
+        try:
+            out[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.strip()] = value
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .scenes import SCENES
+    from .source_terms import SOURCE_TERMS
+
+    ap = argparse.ArgumentParser(prog="torchsph", description="Implicit incompressible SPH (IISPH) in PyTorch")
+    sub = ap.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="simulate a scene and write stats.jsonl, summary.json (and trajectory.npz)")
+    run.add_argument("scene", help=f"scene name: {', '.join(sorted(SCENES))}")
+    run.add_argument("--source", default="VD+PS", help=f"source term: {', '.join(sorted(SOURCE_TERMS))} (default VD+PS)")
+    run.add_argument("--t-end", type=float, required=True, help="simulated time (s)")
+    step = run.add_mutually_exclusive_group()
+    step.add_argument("--dt", type=float, help="fixed time step (s)")
+    step.add_argument("--cfl", type=float, help="adaptive step dt = CFL h / v_max (capped by --dt-max)")
+    run.add_argument("--dt-max", type=float, help="cap of the adaptive step (s)")
+    run.add_argument("--spacing", type=float, help="particle spacing h (m)")
+    run.add_argument("--set", action="append", metavar="KEY=VALUE",
+                     help="scene parameter (see `torchsph scenes`), or solver.FIELD for a solver setting "
+                          "(e.g. solver.tol_di=1e-4); repeatable")
+    run.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
+    run.add_argument("--dtype", default="float64", choices=["float32", "float64"])
+    run.add_argument("--frame-dt", type=float, help="write trajectory.npz with a frame every F seconds")
+    run.add_argument("--neighbor-backend", default="auto")
+    run.add_argument("--out", required=True, help="output folder")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    sub.add_parser("scenes", help="list the scenes and their parameters")
+    return ap
+
+
+def main(argv=None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    from .scenes import describe_scenes, make_scene
+
+    if args.command == "scenes":
+        print(describe_scenes())
+        return 0
+    from .runner import run_to_directory
+    from .simulation import Simulation
+
+    try:
+        sets = _parse_sets(args.set)
+        solver = {k[len("solver."):]: v for k, v in sets.items() if k.startswith("solver.")}
+        params = {k: v for k, v in sets.items() if not k.startswith("solver.")}
+        if args.spacing is not None:
+            params["spacing"] = args.spacing
+        if args.device.startswith("cuda") and not torch.cuda.is_available():
+            raise ValueError(f"device {args.device!r} asked for, but this torch has no CUDA device; use --device cpu")
+        scene = make_scene(args.scene, **params)
+        sim = Simulation(scene, source=args.source, dt=args.dt, cfl=args.cfl, dt_max=args.dt_max,
+                         device=args.device, dtype=getattr(torch, args.dtype), solver=solver,
+                         neighbor_backend=args.neighbor_backend)
+        print(f"{scene.describe()}; source {args.source}; output in {os.path.abspath(args.out)}", file=sys.stderr)
+        summary = run_to_directory(sim, args.t_end, args.out, frame_dt=args.frame_dt, progress=not args.quiet)
+    except KeyboardInterrupt:
+        print(f"interrupted; what was computed is in {os.path.abspath(args.out)}", file=sys.stderr)
+        return 130
+    except ValueError as exc:
+        print(f"torchsph: error: {exc}", file=sys.stderr)
+        return 2
+    if summary["status"] == "error":
+        print(f"torchsph: the run stopped: {summary['error']}\n(output so far in {os.path.abspath(args.out)})",
+              file=sys.stderr)
+        return 1
+    files = ", ".join(f for f in ("stats.jsonl", "summary.json", "trajectory.npz") if os.path.exists(os.path.join(args.out, f)))
+    print(f"done: {summary['steps']} steps in {summary['wall_s']:.1f} s "
+          f"({summary['ms_per_step'].get('total', 0):.1f} ms/step, iterations/step "
+          f"{', '.join(f'{k} {v:.2f}' for k, v in summary['iterations_mean'].items())}); "
+          f"wrote {files} to {os.path.abspath(args.out)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
