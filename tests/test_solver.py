@@ -425,3 +425,30 @@ def test_solver_config_from_dict():
     c = SolverConfig.from_dict({"tol_di": 5e-4, "max_iter": 50})
     assert c.tol_di == 5e-4 and c.settings("DI").max_iter == 50 and c.settings("VD").tol == 1e-4
     assert c.settings("PS").tol == 1e-3
+
+
+def test_csr_operator_equals_scatter_operator():
+    scene, st, k, nb, rho, op = operator_setup()
+    ref = IISPHOperator(nb, st.mass, rho, ops.kernel_gradients(nb, k), st.fluid, op.dt, layout="scatter")
+    g = torch.Generator().manual_seed(4)
+    p = torch.rand(st.num_particles, generator=g, dtype=torch.float64) * 100 * st.fluid
+    v = torch.randn(st.num_particles, 2, generator=g, dtype=torch.float64) * st.fluid.unsqueeze(1)
+    assert op.layout == "csr"
+    torch.testing.assert_close(op.apply(p), ref.apply(p), rtol=1e-12, atol=1e-15)
+    torch.testing.assert_close(op.acceleration(p), ref.acceleration(p), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(op.density_rate(v), ref.density_rate(v), rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="unknown operator layout 'dense'"):
+        IISPHOperator(nb, st.mass, rho, ops.kernel_gradients(nb, k), st.fluid, op.dt, layout="dense")
+
+
+@pytest.mark.parametrize("source", sorted(SOURCE_TERMS))
+def test_simulation_with_either_operator_layout(source):
+    runs = []
+    for layout in ("csr", "scatter"):
+        sim = Simulation(make_scene("dam_break_2d", spacing=0.1), source=source, dt=0.005, operator=layout)
+        for _ in range(10):
+            sim.step()
+        runs.append(sim.state)
+    torch.testing.assert_close(runs[0].pos, runs[1].pos, rtol=0, atol=1e-10)
+    with pytest.raises(ValueError, match="unknown operator layout"):
+        Simulation(make_scene("dam_break_2d", spacing=0.1), operator="dense")

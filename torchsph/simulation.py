@@ -148,6 +148,8 @@ class Simulation:
         device, dtype: where and in which precision to simulate (default CPU, float64).
         solver: :class:`SolverConfig` or a dict of its fields.
         neighbor_backend: see :func:`torchsph.find_neighbors`.
+        operator: layout of the pressure operator, ``"csr"`` (sparse matrices, fast) or
+            ``"scatter"`` (the plain reference path); see :class:`torchsph.iisph.IISPHOperator`.
     """
 
     def __init__(
@@ -162,6 +164,7 @@ class Simulation:
         dtype=torch.float64,
         solver=None,
         neighbor_backend: str = "auto",
+        operator: str = "csr",
     ):
         if isinstance(scenes, (Scene, str)):
             scenes = [scenes]
@@ -177,6 +180,8 @@ class Simulation:
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
         self.neighbor_backend = neighbor_backend
+        check_choice("operator layout", operator, IISPHOperator.LAYOUTS)
+        self.operator = operator
         first = scenes[0]
         self.dim, self.spacing, self.rho0 = first.dim, first.spacing, first.rho0
         self.kernel = get_kernel(first.kernel, self.dim, self.spacing)
@@ -292,7 +297,7 @@ class Simulation:
             ctx = dict(nbrs=nbrs, gradW=gradW, rho=rho, dt=dt)
             v_star = st.vel + dt * self._nonpressure(ctx)
         with self._timed(ms, "pressure"):
-            op = IISPHOperator(nbrs, st.mass, rho, gradW, st.fluid, dt)
+            op = IISPHOperator(nbrs, st.mass, rho, gradW, st.fluid, dt, layout=self.operator)
             problem = StepProblem(self, op, nbrs, gradW, rho, v_star, dt)
             update = self.source.advance(problem)
         with self._timed(ms, "integrate"):

@@ -1,0 +1,129 @@
+#!/usr/bin/env python
+"""Solver benchmark: torchsph DI, VD and VD+PS beside SPlisHSPlasH IISPH on one scene.
+
+The scene is the SPlisHSPlasH runner's corner breaking dam (../shared/anchors/splishsplash/):
+a 1.2 m cube of water (27k particles at spacing 0.04), a closed 3 m box with one-layer walls,
+wall gap 1.1 spacings, gravity -y. Each configuration runs the same number of steps from the
+same start, at dt = 1 ms and 4 ms; the first steps are warm-up and are not timed. Prints ms
+per step, ms per pressure iteration, iterations per step and the measured mean density error
+(actual density at the start of each step, mean of max(rho/rho0 - 1, 0)) for both codes.
+
+    python scripts/bench_solver.py                                   # full (a few minutes)
+    python scripts/bench_solver.py --spacing 0.1 --steps 3 --sources DI  # quick
+    TORCHSPH_ANCHOR_PYTHON=/path/to/venv/bin/python python scripts/bench_solver.py
+        (a Python with pysplishsplash==2.19.0 installed runs SPlisHSPlasH in the same run)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, ".."))
+
+import torch  # noqa: E402
+
+from torchsph import Simulation, make_scene  # noqa: E402
+
+ANCHOR = os.path.join(HERE, "..", "..", "shared", "anchors", "splishsplash", "run_anchor.py")
+
+
+def run_torchsph(source, dt, args):
+    scene = make_scene("corner_dam_3d", block=args.block, spacing=args.spacing, wall_gap=1.1)
+    sim = Simulation(scene, source=source, dt=dt, dtype=getattr(torch, args.dtype), solver={"min_iter": args.min_iter})
+    rows = []
+    for k in range(args.warmup + args.steps):
+        info = sim.step()
+        if k >= args.warmup:
+            rows.append(info)
+    iters = [sum(v[0] for v in r.iterations.values()) for r in rows]
+    pressure_ms = sum(r.ms["pressure"] for r in rows)
+    return dict(
+        code="torchsph", method=source, dt=dt, fluid=scene.num_fluid, boundary=scene.num_boundary,
+        ms_per_step=statistics.median(r.ms["total"] for r in rows),
+        ms_neighbors=statistics.median(r.ms["neighbors"] for r in rows),
+        ms_pressure=statistics.median(r.ms["pressure"] for r in rows),
+        ms_per_iteration=pressure_ms / max(sum(iters), 1),
+        iterations=sum(iters) / len(iters),
+        iterations_by_solve={n: sum(r.iterations[n][0] for r in rows) / len(rows) for n in rows[0].iterations},
+        density_error=sum(r.density_error_avg[0] for r in rows) / len(rows),
+    )
+
+
+def run_anchor(dt, args):
+    py = args.anchor_python or os.environ.get("TORCHSPH_ANCHOR_PYTHON")
+    if not py or not os.path.exists(ANCHOR):
+        return None
+    if not os.path.exists(py):
+        print(f"SPlisHSPlasH not run: no Python at {py}", file=sys.stderr)
+        return None
+    cmd = [py, ANCHOR, "--method", "IISPH", "--radius", str(args.spacing / 2), "--water", *[str(args.block)] * 3,
+           "--dt", str(dt), "--steps", str(args.warmup + args.steps), "--min-iter", str(args.min_iter), "--quiet"]
+    env = dict(os.environ, OMP_NUM_THREADS=str(torch.get_num_threads()))
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=args.timeout)
+    if out.returncode != 0:
+        print(f"SPlisHSPlasH run failed: {out.stderr[-500:]}", file=sys.stderr)
+        return None
+    d = json.loads(out.stdout.strip().splitlines()[-1])
+    return dict(
+        code="SPlisHSPlasH", method="IISPH (DI)", dt=dt, fluid=d["fluid_particles"], boundary=d["boundary_particles"],
+        ms_per_step=d["ms_per_step"], ms_neighbors=d["ms_per_step_nsearch"], ms_pressure=d["ms_per_step_pressure_solve"],
+        ms_per_iteration=d["ms_per_pressure_iteration"], iterations=d["pressure_iters_mean"],
+        iterations_by_solve={"DI": d["pressure_iters_mean"]}, density_error=d["avg_density_err_mean"],
+    )
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--spacing", type=float, default=0.04)
+    ap.add_argument("--block", type=float, default=1.2, help="side of the water cube (m)")
+    ap.add_argument("--dts", default="0.001,0.004")
+    ap.add_argument("--sources", default="DI,VD,VD+PS")
+    ap.add_argument("--steps", type=int, default=20, help="timed steps per configuration")
+    ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--min-iter", type=int, default=2)
+    ap.add_argument("--dtype", default="float32", choices=["float32", "float64"],
+                    help="float32 matches SPlisHSPlasH's single-precision build")
+    ap.add_argument("--anchor-python", help="Python with pysplishsplash 2.19.0 (or $TORCHSPH_ANCHOR_PYTHON)")
+    ap.add_argument("--timeout", type=float, default=900)
+    ap.add_argument("--json", help="also write the raw results here")
+    args = ap.parse_args(argv)
+
+    load = os.getloadavg()[0]
+    results = []
+    for dt in [float(x) for x in args.dts.split(",")]:
+        for source in args.sources.split(","):
+            t0 = time.perf_counter()
+            results.append(run_torchsph(source, dt, args))
+            print(f"  torchsph {source} dt={dt}: {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+        anchor = run_anchor(dt, args)
+        if anchor:
+            results.append(anchor)
+    print(f"\nCorner breaking dam, spacing {args.spacing}, {results[0]['fluid']} fluid + {results[0]['boundary']} wall "
+          f"particles, {args.steps} timed steps after {args.warmup} warm-up, torchsph {args.dtype} with "
+          f"{torch.get_num_threads()} threads; load average at start {load:.2f}\n")
+    print("| dt (ms) | code | method | ms / step | neighbours ms | pressure ms | ms / iteration | iterations / step | "
+          "mean density error (%) | step vs SPlisHSPlasH | iteration vs SPlisHSPlasH |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in results:
+        ref = next((a for a in results if a["code"] == "SPlisHSPlasH" and a["dt"] == r["dt"]), None)
+        rs = f"{r['ms_per_step'] / ref['ms_per_step']:.2f}" if ref else "-"
+        ri = f"{r['ms_per_iteration'] / ref['ms_per_iteration']:.2f}" if ref else "-"
+        its = " + ".join(f"{v:.2f}" for v in r["iterations_by_solve"].values())
+        print(f"| {1e3 * r['dt']:g} | {r['code']} | {r['method']} | {r['ms_per_step']:.1f} | {r['ms_neighbors']:.1f} | "
+              f"{r['ms_pressure']:.1f} | {r['ms_per_iteration']:.2f} | {its} | {100 * r['density_error']:.4f} | {rs} | {ri} |")
+    if not any(r["code"] == "SPlisHSPlasH" for r in results):
+        print("\n(SPlisHSPlasH not run: set TORCHSPH_ANCHOR_PYTHON to a Python with pysplishsplash==2.19.0)")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(dict(results=results, load=load), f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
