@@ -56,36 +56,42 @@ class SourceTerm:
         raise NotImplementedError
 
 
-def _move(problem, p, info_name, info) -> Update:
-    """``v = v* + dt a^p(p)``, ``x = x + dt v`` (symplectic Euler, shared by DI and VD)."""
-    dt = problem.dt
-    vel = problem.v_star + dt * problem.op.acceleration(p)
-    pos = problem.pos + dt * vel * problem.fluid_col
-    return Update(pos=pos, vel=vel, p=p, infos={info_name: info})
+class _SingleSolve(SourceTerm):
+    """One solve with source ``rhs(problem, v*)``, then ``v = v* + dt a^p(p)``, ``x = x + dt v``
+    (symplectic Euler); DI and VD differ only in the source."""
+
+    @staticmethod
+    def rhs(problem, v: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def advance(self, problem) -> Update:
+        (name,) = self.solves
+        p, info = problem.solve(name, self.rhs(problem, problem.v_star))
+        vel = problem.v_star + problem.dt * problem.op.acceleration(p)
+        pos = problem.pos + problem.dt * vel * problem.fluid_col
+        return Update(pos=pos, vel=vel, p=p, infos={name: info})
 
 
 @register_source_term("DI")
-class DensityInvariance(SourceTerm):
+class DensityInvariance(_SingleSolve):
     """Density invariance (eq. 11): drive the predicted density to ``rho0``."""
 
     solves = ("DI",)
 
-    def advance(self, problem) -> Update:
-        s = problem.rho0 - problem.predicted_density(problem.v_star)
-        p, info = problem.solve("DI", s)
-        return _move(problem, p, "DI", info)
+    @staticmethod
+    def rhs(problem, v):
+        return problem.rho0 - problem.predicted_density(v)
 
 
 @register_source_term("VD")
-class VelocityDivergence(SourceTerm):
+class VelocityDivergence(_SingleSolve):
     """Velocity divergence (eq. 7): make ``v(t+dt)`` divergence-free."""
 
     solves = ("VD",)
 
-    def advance(self, problem) -> Update:
-        s = problem.rho - problem.predicted_density(problem.v_star)
-        p, info = problem.solve("VD", s)
-        return _move(problem, p, "VD", info)
+    @staticmethod
+    def rhs(problem, v):
+        return problem.rho - problem.predicted_density(v)
 
 
 @register_source_term("VD+PS")
@@ -101,9 +107,9 @@ class VelocityDivergenceParticleShift(SourceTerm):
     def advance(self, problem) -> Update:
         vd = self.vd.advance(problem)  # v' and x** = x + dt v'
         v_prime, x_star2 = vd.vel, vd.pos
-        s = problem.rho0 - problem.predicted_density(v_prime)  # rho** on the current neighbourhood
-        p_shift, info = problem.solve("PS", s)
-        shift = problem.dt**2 * problem.op.acceleration(p_shift) * problem.fluid_col  # eq. 16
+        # a DI source for v': rho** on the current neighbourhood
+        p_shift, info = problem.solve("PS", DensityInvariance.rhs(problem, v_prime))
+        shift = problem.dt**2 * problem.op.acceleration(p_shift) * problem.fluid_col  # positions only
         grad_v = problem.velocity_gradient(v_prime)  # eq. 19, neighbourhood of x(t)
         vel = v_prime + torch.bmm(grad_v, shift.unsqueeze(2)).squeeze(2)  # eq. 17
         infos = dict(vd.infos)
