@@ -221,3 +221,37 @@ def test_torch_cluster_refuses_periodic():
 def test_torch_cluster_missing_says_how_to_install():
     with pytest.raises(ValueError, match="--no-build-isolation torch-cluster"):
         find_neighbors(torch.rand(4, 2), 0.1, backend="torch_cluster")
+
+
+@pytest.mark.parametrize("backend", list(BACKENDS))
+def test_receiver_subset(backend):
+    """With receivers given, exactly the full search's pairs whose receiver is in the subset."""
+    backend_ok(backend)
+    g = torch.Generator().manual_seed(13)
+    pos = torch.rand(700, 3, generator=g, dtype=torch.float64)
+    batch = (torch.arange(700) >= 300).long()
+    mask = torch.rand(700, generator=g) < 0.4
+    full = find_neighbors(pos, 0.15, batch=batch, backend="brute_force")
+    expected = {(i, j) for i, j in pair_set(full) if mask[i]}
+    for recv in (mask, mask.nonzero().squeeze(1).flip(0)):
+        got = find_neighbors(pos, 0.15, batch=batch, receivers=recv, backend=backend)
+        assert pair_set(got) == expected and len(got) == len(expected)
+        assert bool((got.i[1:] >= got.i[:-1]).all())
+    assert len(find_neighbors(pos, 0.15, receivers=torch.zeros(700, dtype=torch.bool), backend=backend)) == 0
+
+
+def test_receiver_subset_periodic():
+    dom = Domain([0, 0], [1, 1], periodic=[True, True])
+    g = torch.Generator().manual_seed(14)
+    pos = torch.rand(500, 2, generator=g, dtype=torch.float64)
+    mask = torch.arange(500) % 3 == 0
+    full = find_neighbors(pos, 0.1, domain=dom, backend="brute_force")
+    got = find_neighbors(pos, 0.1, domain=dom, receivers=mask)
+    assert pair_set(got) == {(i, j) for i, j in pair_set(full) if mask[i]}
+
+
+def test_bad_receivers():
+    with pytest.raises(ValueError, match=r"receivers mask must have shape \[4\]"):
+        find_neighbors(torch.rand(4, 2), 0.1, receivers=torch.ones(3, dtype=torch.bool))
+    with pytest.raises(ValueError, match=r"receivers indices must lie in \[0, 4\)"):
+        find_neighbors(torch.rand(4, 2), 0.1, receivers=torch.tensor([0, 9]))

@@ -82,13 +82,14 @@ def _finish(pos, i, j, radius, domain, batch) -> Neighbors:
 # --------------------------------------------------------------------------------------------
 
 
-def _brute_force(pos, radius, batch, domain, *, max_pairs: int = 1 << 24) -> Neighbors:
+def _brute_force(pos, radius, batch, domain, receivers=None, *, max_pairs: int = 1 << 24) -> Neighbors:
     n, d = pos.shape
     rows = max(1, max_pairs // max(n, 1))
+    recv = torch.arange(n, device=pos.device) if receivers is None else receivers
     parts = []
     all_j = torch.arange(n, device=pos.device)
-    for start in range(0, n, rows):
-        ii = torch.arange(start, min(n, start + rows), device=pos.device)
+    for start in range(0, recv.numel(), rows):
+        ii = recv[start : start + rows]
         i = ii.repeat_interleave(n)
         j = all_j.repeat(ii.numel())
         parts.append(_finish(pos, i, j, radius, domain, batch))
@@ -174,11 +175,12 @@ class _Grid:
         end = torch.searchsorted(self.sorted_key, key_hi, right=True)
         return start, end
 
-    def windows(self, s: int, e: int):
-        """Candidate runs ``(start, count)`` into the sorted order for particles ``s..e-1``: ``[C, R]``."""
+    def windows(self, rows):
+        """Candidate runs ``(start, count)`` into the sorted order for the particles ``rows`` (a
+        slice or an index tensor): ``[C, R]``."""
         sub = self.sub
-        b = self.batch[s:e] if self.batch is not None else self.coords[0].new_zeros(e - s)
-        *slow, (c_row, m_row, wrap_row) = [(c[s:e], m, w) for c, m, w in zip(self.coords, self.ncell, self.wrap)]
+        b = self.batch[rows] if self.batch is not None else torch.zeros_like(self.coords[0][rows])
+        *slow, (c_row, m_row, wrap_row) = [(c[rows], m, w) for c, m, w in zip(self.coords, self.ncell, self.wrap)]
         # runs along the row axis: [c - sub, c + sub], clipped, plus the wrapped parts if periodic
         if wrap_row and 2 * sub + 1 >= m_row:
             spans = [(torch.zeros_like(c_row), torch.full_like(c_row, m_row - 1))]
@@ -216,7 +218,7 @@ class _Grid:
         return torch.stack(starts, 1), torch.stack(counts, 1)
 
 
-def _cell_list(pos, radius, batch, domain, *, sub: int = 2, max_candidates: int = 1 << 22) -> Neighbors:
+def _cell_list(pos, radius, batch, domain, receivers=None, *, sub: int = 2, max_candidates: int = 1 << 22) -> Neighbors:
     n, d = pos.shape
     grid = _Grid(pos, radius, batch, domain, sub)
     periodic = domain.periodic if domain is not None else (False,) * d
@@ -226,7 +228,14 @@ def _cell_list(pos, radius, batch, domain, *, sub: int = 2, max_candidates: int 
     x_s = [pos[grid.perm, a].contiguous() for a in range(d)]
     # candidate runs of every particle, then chunks of particles with bounded candidate work
     step = max(1, max_candidates // 64)
-    runs = [grid.windows(s, min(n, s + step)) for s in range(0, n, step)]
+    nr = n if receivers is None else receivers.numel()
+    if nr == 0:
+        return _empty(n, d, radius, pos)
+
+    def rows(s, e):  # receivers s..e-1: a slice of all particles, or of the receiver list
+        return slice(s, e) if receivers is None else receivers[s:e]
+
+    runs = [grid.windows(rows(s, min(nr, s + step))) for s in range(0, nr, step)]
     run_start = torch.cat([r[0] for r in runs]) if len(runs) > 1 else runs[0][0]
     run_count = torch.cat([r[1] for r in runs]) if len(runs) > 1 else runs[0][1]
     del runs
@@ -234,7 +243,7 @@ def _cell_list(pos, radius, batch, domain, *, sub: int = 2, max_candidates: int 
     r2 = radius * radius
     parts = []
     for s, e in _chunk_bounds(per_particle, max_candidates):
-        idx = torch.arange(s, e, device=pos.device)
+        idx = torch.arange(s, e, device=pos.device) if receivers is None else receivers[s:e]
         start, count = run_start[s:e], run_count[s:e]
         count_flat = count.reshape(-1)
         total = int(per_particle[s:e].sum().item())
@@ -319,7 +328,7 @@ def _neighbor_bound(pos, radius, batch) -> int:
     return int(grid.max().item())
 
 
-def _torch_cluster(pos, radius, batch, domain) -> Neighbors:
+def _torch_cluster(pos, radius, batch, domain, receivers=None) -> Neighbors:
     if domain is not None and domain.any_periodic:
         raise ValueError(
             "backend 'torch_cluster' does not support periodic axes; use backend='cell_list' "
@@ -344,6 +353,11 @@ def _torch_cluster(pos, radius, batch, domain) -> Neighbors:
             f"torch-cluster returned {int(hits.max())} neighbours for one particle, the cap {cap} it was "
             "given; its result may be truncated. Use backend='cell_list'"
         )
+    if receivers is not None:
+        wanted = torch.zeros(n, dtype=torch.bool, device=pos.device)
+        wanted[receivers] = True
+        sel = wanted[i].nonzero().squeeze(1)
+        i, j = i[sel], j[sel]
     order = torch.argsort(i * n + j)
     return _finish(pos, i[order], j[order], radius, None, batch)
 
@@ -364,6 +378,7 @@ def find_neighbors(
     *,
     batch: Optional[torch.Tensor] = None,
     domain: Optional[Domain] = None,
+    receivers: Optional[torch.Tensor] = None,
     backend: str = "auto",
 ) -> Neighbors:
     """All pairs of particles closer than ``radius`` (exact; never truncated).
@@ -374,6 +389,9 @@ def find_neighbors(
         batch: scene index per particle ``[N]``, sorted (PyG style); pairs never cross scenes.
         domain: the box; on its periodic axes pairs are found across the period with the minimum
             image. Periodic axes need ``upper - lower >= 2 * radius``.
+        receivers: only pairs whose receiver ``i`` is one of these particles (a boolean mask
+            ``[N]`` or indices); senders are all particles. The solver uses it to search for
+            fluid receivers only (static walls need no sums of their own).
         backend: ``"auto"`` (the cell list), ``"cell_list"``, ``"torch_cluster"`` (non-periodic,
             needs torch-cluster) or ``"brute_force"`` (O(N^2), for tests).
 
@@ -398,8 +416,19 @@ def find_neighbors(
             domain = None
         else:
             pos = domain.wrap(pos)
+    if receivers is not None:
+        if not isinstance(receivers, torch.Tensor):
+            raise ValueError("receivers must be a boolean mask [N] or an index tensor")
+        if receivers.dtype == torch.bool:
+            if receivers.shape != (n,):
+                raise ValueError(f"a receivers mask must have shape [{n}], got {list(receivers.shape)}")
+            receivers = receivers.nonzero().squeeze(1)
+        else:
+            receivers = torch.unique(receivers.long())  # sorted, so pairs stay sorted by i
+            if receivers.numel() and (int(receivers[0]) < 0 or int(receivers[-1]) >= n):
+                raise ValueError(f"receivers indices must lie in [0, {n})")
     if n == 0:
         return _empty(n, d, radius, pos)
     if backend == "auto":
         backend = "cell_list"
-    return BACKENDS[backend](pos, radius, batch, domain)
+    return BACKENDS[backend](pos, radius, batch, domain, receivers)

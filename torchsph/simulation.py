@@ -286,9 +286,9 @@ class Simulation:
         ms: Dict[str, float] = {}
         t_start = time.perf_counter()
         with self._timed(ms, "neighbors"):
+            # only fluid particles receive: static walls need no sums of their own
             nbrs = find_neighbors(st.pos, self.kernel.support, batch=st.batch, domain=self.domain,
-                                  backend=self.neighbor_backend)
-            nbrs = nbrs.select(st.fluid[nbrs.i])  # only fluid particles receive
+                                  receivers=st.fluid, backend=self.neighbor_backend)
         with self._timed(ms, "forces"):
             rho = density(nbrs, st.mass, self.kernel)
             rho = torch.where(st.fluid, rho, torch.full_like(rho, self.rho0))
