@@ -49,6 +49,14 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--neighbor-backend", default="auto")
     run.add_argument("--out", required=True, help="output folder")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    tb = run.add_argument_group("TensorBoard (on by default: OUT/tensorboard; view with tensorboard --logdir OUT)")
+    tb.add_argument("--tensorboard", metavar="DIR", help="event folder (default OUT/tensorboard)")
+    tb.add_argument("--no-tensorboard", action="store_true", help="write no events")
+    tb.add_argument("--scalars-every", type=int, default=1, help="steps between scalar records (0: off)")
+    tb.add_argument("--histograms-every", type=int, default=50, help="steps between histograms (0: off)")
+    tb.add_argument("--images-every", type=int, default=50, help="steps between flow pictures (0: off)")
+    tb.add_argument("--history-every", type=int, default=50, help="steps between convergence curves (0: off)")
+    tb.add_argument("--png", action="store_true", help="also save the pictures as PNG files in OUT/images")
     sub.add_parser("scenes", help="list the scenes and their parameters")
     return ap
 
@@ -78,7 +86,16 @@ def main(argv=None) -> int:
                          device=args.device, dtype=getattr(torch, args.dtype), solver=solver,
                          neighbor_backend=args.neighbor_backend)
         print(f"{scene.describe()}; source {args.source}; output in {os.path.abspath(args.out)}", file=sys.stderr)
-        summary = run_to_directory(sim, args.t_end, args.out, frame_dt=args.frame_dt, progress=not args.quiet)
+        tensorboard = None
+        if not args.no_tensorboard:
+            tensorboard = dict(
+                log_dir=args.tensorboard or os.path.join(args.out, "tensorboard"),
+                scalars_every=args.scalars_every, histograms_every=args.histograms_every,
+                images_every=args.images_every, history_every=args.history_every,
+                png_dir=os.path.join(args.out, "images") if args.png else None,
+            )
+        summary = run_to_directory(sim, args.t_end, args.out, frame_dt=args.frame_dt, progress=not args.quiet,
+                                   tensorboard=tensorboard)
     except KeyboardInterrupt:
         print(f"interrupted; what was computed is in {os.path.abspath(args.out)}", file=sys.stderr)
         return 130
@@ -89,11 +106,14 @@ def main(argv=None) -> int:
         print(f"torchsph: the run stopped: {summary['error']}\n(output so far in {os.path.abspath(args.out)})",
               file=sys.stderr)
         return 1
-    files = ", ".join(f for f in ("stats.jsonl", "summary.json", "trajectory.npz") if os.path.exists(os.path.join(args.out, f)))
+    files = ", ".join(f for f in ("stats.jsonl", "summary.json", "trajectory.npz", "tensorboard", "images")
+                      if os.path.exists(os.path.join(args.out, f)))
     print(f"done: {summary['steps']} steps in {summary['wall_s']:.1f} s "
           f"({summary['ms_per_step'].get('total', 0):.1f} ms/step, iterations/step "
           f"{', '.join(f'{k} {v:.2f}' for k, v in summary['iterations_mean'].items())}); "
           f"wrote {files} to {os.path.abspath(args.out)}")
+    if tensorboard:
+        print(f"view: tensorboard --logdir {os.path.abspath(tensorboard['log_dir'])}")
     return 0
 
 

@@ -112,13 +112,23 @@ def run_to_directory(
     frame_dt: Optional[float] = None,
     progress: bool = True,
     extra_summary: Optional[dict] = None,
+    tensorboard: Optional[dict] = None,
 ) -> dict:
-    """Run ``sim`` to ``t_end`` writing the output files into ``out``; returns the summary."""
+    """Run ``sim`` to ``t_end`` writing the output files into ``out``; returns the summary.
+
+    ``tensorboard``: keyword arguments of :class:`torchsph.tensorboard.TensorBoardLogger`
+    (``log_dir`` included) to stream the run to TensorBoard; None for no events.
+    """
     if sim.num_scenes != 1:
         raise ValueError("run_to_directory writes one scene; run batches with Simulation.run")
     if frame_dt is not None and not frame_dt > 0:
         raise ValueError(f"frame_dt must be > 0, got {frame_dt!r}")
     os.makedirs(out, exist_ok=True)
+    logger = None
+    if tensorboard is not None:
+        from .tensorboard import TensorBoardLogger
+
+        logger = TensorBoardLogger(**tensorboard).attach(sim)
     frames = _Frames(sim) if frame_dt else None
     next_frame = 0.0
     bar = Progress(t_end, enabled=progress)
@@ -186,6 +196,7 @@ def run_to_directory(
                 device=str(sim.device),
                 dtype=str(sim.dtype).replace("torch.", ""),
                 threads=torch.get_num_threads(),
+                tensorboard=tensorboard.get("log_dir") if tensorboard else None,
                 versions=versions(),
                 **(extra_summary or {}),
             )
@@ -194,6 +205,9 @@ def run_to_directory(
             os.replace(os.path.join(out, "summary.json.tmp"), os.path.join(out, "summary.json"))
             if frames:
                 frames.write(os.path.join(out, "trajectory.npz"))
+            if logger is not None:
+                logger.close()
+                sim.loggers.remove(logger)
     if status == "interrupted":
         raise KeyboardInterrupt
     return summary

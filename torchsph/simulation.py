@@ -73,16 +73,21 @@ class StepInfo:
     ekin: List[float]  # kinetic energy of the fluid at the step's end (J)
     vmax: List[float]  # largest fluid speed at the step's end (m/s)
     num_fluid: List[int]
-    ms: Dict[str, float] = field(default_factory=dict)  # wall time per phase and total (all scenes)
+    neighbors_mean: List[float] = field(default_factory=list)  # neighbours per fluid particle (self excluded)
+    neighbors_max: List[int] = field(default_factory=list)
+    ms: Dict[str, float] = field(default_factory=dict)  # wall time per phase, per solve ("solve_VD") and total
     history: Optional[Dict[str, List[List[float]]]] = None  # residual per iteration, if recorded
+    spacing: float = 0.0  # particle spacing h, for the CFL number vmax dt / h
 
     def scene(self, k: int = 0) -> dict:
         """The numbers of scene ``k`` as a flat JSON-ready dict (``stats.jsonl`` lines)."""
         out = dict(step=self.step, t=self.t, dt=self.dt)
         out["iterations"] = {name: v[k] for name, v in self.iterations.items()}
         out["residual"] = {name: v[k] for name, v in self.residual.items()}
-        for name in ("density_error_avg", "density_max", "volume_ratio", "ekin", "vmax", "num_fluid"):
+        for name in ("density_error_avg", "density_max", "volume_ratio", "ekin", "vmax", "num_fluid",
+                     "neighbors_mean", "neighbors_max"):
             out[name] = getattr(self, name)[k]
+        out["cfl"] = self.vmax[k] * self.dt / self.spacing if self.spacing else None
         out["ms"] = dict(self.ms)
         if self.history is not None:
             out["history"] = {name: [it[k] for it in h] for name, h in self.history.items()}
@@ -100,7 +105,7 @@ class StepProblem:
         self.rho0 = sim.rho0
         self.fluid = st.fluid
         self.fluid_col = st.fluid.to(st.pos.dtype).unsqueeze(1)
-        self.infos: Dict[str, SolveInfo] = {}
+        self.ms: Dict[str, float] = {}  # wall time of each solve
 
     def predicted_density(self, v: torch.Tensor) -> torch.Tensor:
         """``rho_i + dt sum_j m_j (v_i - v_j) . gradW_ij`` on the current neighbourhood."""
@@ -109,6 +114,7 @@ class StepProblem:
     def solve(self, name: str, rhs: torch.Tensor):
         """Relaxed Jacobi for ``A p = rhs``, warm-started from this solve's previous pressure."""
         sim = self.sim
+        t0 = time.perf_counter()
         prev = sim.warm.get(name)
         p0 = sim.config.warm_start * prev if prev is not None else torch.zeros_like(rhs)
         p, info = relaxed_jacobi(
@@ -122,9 +128,12 @@ class StepProblem:
             num_scenes=sim.num_scenes,
             scale=self.rho0,
             clamp=sim.clamp_mask,
-            record_history=sim.config.record_history,
+            record_history=sim.config.record_history or sim.record_history,
         )
         sim.warm[name] = p
+        if p.is_cuda:
+            torch.cuda.synchronize()
+        self.ms[f"solve_{name}"] = 1e3 * (time.perf_counter() - t0)
         return p, info
 
     def velocity_gradient(self, v: torch.Tensor) -> torch.Tensor:
@@ -201,6 +210,8 @@ class Simulation:
         # N_f m / rho0 per scene: the volume of the fluid at rest density
         self.initial_volume = scatter_sum(self.state.mass * fluid.to(dtype), b, self.num_scenes) / self.rho0
         self.warm: Dict[str, torch.Tensor] = {}
+        self.loggers: List[object] = []  # objects with log_step(sim, info); see torchsph.tensorboard
+        self.record_history = False  # record the residual of every iteration in the next step
         self.t = 0.0
         self.step_count = 0
         self._dt_last = None
@@ -285,6 +296,7 @@ class Simulation:
             )
         ms: Dict[str, float] = {}
         t_start = time.perf_counter()
+        self.record_history = any(lg.wants_history(self.step_count + 1) for lg in self.loggers)
         with self._timed(ms, "neighbors"):
             # only fluid particles receive: static walls need no sums of their own
             nbrs = find_neighbors(st.pos, self.kernel.support, batch=st.batch, domain=self.domain,
@@ -300,8 +312,9 @@ class Simulation:
             op = IISPHOperator(nbrs, st.mass, rho, gradW, st.fluid, dt, layout=self.operator)
             problem = StepProblem(self, op, nbrs, gradW, rho, v_star, dt)
             update = self.source.advance(problem)
+            ms.update(problem.ms)
         with self._timed(ms, "integrate"):
-            stats_start = self._density_stats(rho)
+            stats_start = self._density_stats(rho) + self._neighbor_stats(nbrs)
             fluid_col = st.fluid.to(st.pos.dtype).unsqueeze(1)
             vel = update.vel * fluid_col + st.vel * (1 - fluid_col)
             pos = self.domain.wrap(update.pos) if self.domain.any_periodic else update.pos
@@ -310,7 +323,19 @@ class Simulation:
             self.step_count += 1
             self._handle_exits()
         ms["total"] = 1e3 * (time.perf_counter() - t_start)
-        return self._info(dt, update.infos, stats_start, ms)
+        info = self._info(dt, update.infos, stats_start, ms)
+        for lg in self.loggers:
+            lg.log_step(self, info)
+        return info
+
+    def _neighbor_stats(self, nbrs):
+        st = self.state
+        b, B = st.batch, self.num_scenes
+        counts = torch.bincount(nbrs.i, minlength=st.num_particles).to(st.pos.dtype)
+        fl = st.fluid.to(st.pos.dtype)
+        mean = scatter_sum(counts * fl, b, B) / scatter_sum(fl, b, B).clamp(min=1.0)
+        cmax = torch.zeros(B, dtype=st.pos.dtype, device=st.pos.device).scatter_reduce(0, b, counts * fl, "amax")
+        return mean, cmax
 
     def _handle_exits(self):
         st = self.state
@@ -358,9 +383,9 @@ class Simulation:
         ekin = scatter_sum(0.5 * st.mass * speed2, b, B)
         vmax = torch.zeros(B, dtype=st.pos.dtype, device=st.pos.device).scatter_reduce(0, b, speed2, "amax").sqrt()
         nf = scatter_sum(fl, b, B)
-        err, dmax, vol = stats_start
+        err, dmax, vol, nmean, nmax = stats_start
         history = None
-        if self.config.record_history:
+        if self.config.record_history or self.record_history:
             history = {k: [h.tolist() for h in v.history] for k, v in infos.items()}
         return StepInfo(
             step=self.step_count,
@@ -374,8 +399,11 @@ class Simulation:
             ekin=ekin.tolist(),
             vmax=vmax.tolist(),
             num_fluid=[int(x) for x in nf.tolist()],
+            neighbors_mean=nmean.tolist(),
+            neighbors_max=[int(x) for x in nmax.tolist()],
             ms=ms,
             history=history,
+            spacing=self.spacing,
         )
 
     def run(self, t_end: float, callback: Optional[Callable[[StepInfo], None]] = None) -> List[StepInfo]:
