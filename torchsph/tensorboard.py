@@ -179,29 +179,31 @@ class TensorBoardLogger:
         self._totals["iterations"] += sum(sum(v) / len(v) for v in info.iterations.values())
         self._totals["ms"] += info.ms.get("total", 0.0)
         if self._on(self.scalars_every, step):
+            values = {}
             for k in range(sim.num_scenes):
                 g = f"scene{k}"
                 for name, v in info.iterations.items():
-                    w.add_scalar(f"{g}/iterations/{name}", v[k], step)
+                    values[f"{g}/iterations/{name}"] = v[k]
                 for name, v in info.residual.items():
-                    w.add_scalar(f"{g}/residual/{name}", v[k], step)
-                w.add_scalar(f"{g}/density/error_mean", info.density_error_avg[k], step)
-                w.add_scalar(f"{g}/density/error_max", info.density_max[k] - 1.0, step)
-                w.add_scalar(f"{g}/volume_ratio", info.volume_ratio[k], step)
-                w.add_scalar(f"{g}/ekin", info.ekin[k], step)
-                w.add_scalar(f"{g}/vmax", info.vmax[k], step)
-                w.add_scalar(f"{g}/cfl", info.vmax[k] * info.dt / sim.spacing, step)
-                w.add_scalar(f"{g}/dt", info.dt, step)
-                w.add_scalar(f"{g}/neighbors/mean", info.neighbors_mean[k], step)
-                w.add_scalar(f"{g}/neighbors/max", info.neighbors_max[k], step)
+                    values[f"{g}/residual/{name}"] = v[k]
+                values[f"{g}/density/error_mean"] = info.density_error_avg[k]
+                values[f"{g}/density/error_max"] = info.density_max[k] - 1.0
+                values[f"{g}/volume_ratio"] = info.volume_ratio[k]
+                values[f"{g}/ekin"] = info.ekin[k]
+                values[f"{g}/vmax"] = info.vmax[k]
+                values[f"{g}/cfl"] = info.vmax[k] * info.dt / sim.spacing
+                values[f"{g}/dt"] = info.dt
+                values[f"{g}/neighbors/mean"] = info.neighbors_mean[k]
+                values[f"{g}/neighbors/max"] = info.neighbors_max[k]
                 for phase, ms in info.ms.items():
-                    w.add_scalar(f"{g}/ms/{phase}", ms, step)
+                    values[f"{g}/ms/{phase}"] = ms
+            self._scalars(values, step)
         if info.history is not None and self._on(self.history_every, step):
             for k in range(sim.num_scenes):
                 for name, hist in info.history.items():
                     tag = f"scene{k}/convergence/{name}/step{step:07d}"
                     for it, values in enumerate(hist):
-                        w.add_scalar(tag, values[k], it)
+                        self._scalars({tag: values[k]}, it)
         if self._on(self.histograms_every, step):
             self._log_histograms(sim, step)
         if self._on(self.images_every, step):
@@ -209,6 +211,14 @@ class TensorBoardLogger:
         if self._on(self.flush_every, step):
             self._log_metrics()
             w.flush()
+
+    def _scalars(self, values: dict, step: int) -> None:
+        """All ``values`` as one event (one protobuf, one write): a step's scalars cost about as
+        much as a single ``add_scalar`` call."""
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        summary = Summary(value=[Summary.Value(tag=tag, simple_value=float(v)) for tag, v in values.items()])
+        self.writer._get_file_writer().add_summary(summary, step)
 
     def _scene_rows(self, sim, k):
         st = sim.state
@@ -258,10 +268,11 @@ class TensorBoardLogger:
     def _log_metrics(self):
         if self._steps == 0 or self._last is None:
             return
-        step = self._last.step
-        self.writer.add_scalar("hparams/iterations_per_step", self._totals["iterations"] / self._steps, step)
-        self.writer.add_scalar("hparams/ms_per_step", self._totals["ms"] / self._steps, step)
-        self.writer.add_scalar("hparams/volume_ratio", self._last.volume_ratio[0], step)
+        self._scalars({
+            "hparams/iterations_per_step": self._totals["iterations"] / self._steps,
+            "hparams/ms_per_step": self._totals["ms"] / self._steps,
+            "hparams/volume_ratio": self._last.volume_ratio[0],
+        }, self._last.step)
 
     def flush(self):
         self._log_metrics()
