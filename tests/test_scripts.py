@@ -41,3 +41,35 @@ def test_docs_python_example_runs():
     text = open(os.path.join(ROOT, "docs", "solver.md")).read()
     code = text.split("```python\n", 1)[1].split("```", 1)[0].replace("t_end=0.2", "t_end=0.02")
     exec(compile(code, "docs/solver.md", "exec"), {})
+
+
+def test_bench_tensorboard_tiny():
+    out = run_script("bench_tensorboard.py", "--steps", "3", "--spacing", "0.1", "--source", "DI")
+    assert "logger time / step time" in out.stdout
+
+
+def test_tensorboard_screenshot(tmp_path):
+    """Starts TensorBoard on a short run and screenshots the scalars page (needs Chromium)."""
+    import shutil
+
+    import pytest
+
+    if not (shutil.which("chromium") or shutil.which("chromium-browser")):
+        pytest.skip("Debian's chromium is not installed")
+    png = tmp_path / "shot.png"
+    run_script("tensorboard_screenshot.py", "--t-end", "0.05", "--out", str(png), timeout=400)
+    from PIL import Image
+
+    img = Image.open(png)
+    assert img.size == (1400, 1000)
+    # a rendered page, not a blank one: TensorBoard's orange header is in the top rows
+    top = img.convert("RGB").crop((0, 0, 1400, 40)).getcolors(1 << 20)
+    assert max(top)[1][0] > 200 and max(top)[1][2] < 100
+
+
+def test_tensorboard_docs_example_runs(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    text = open(os.path.join(ROOT, "docs", "tensorboard.md")).read()
+    code = text.split("```python\n", 1)[1].split("```", 1)[0]
+    exec(compile(code, "docs/tensorboard.md", "exec"), {})
+    assert os.listdir(tmp_path / "runs" / "tb" / "mine")

@@ -33,7 +33,7 @@ def test_logged_scalars_equal_step_infos(tmp_path):
                 "scene0/density/error_mean", "scene0/density/error_max", "scene0/volume_ratio", "scene0/ekin",
                 "scene0/vmax", "scene0/cfl", "scene0/dt", "scene0/neighbors/mean", "scene0/neighbors/max",
                 "scene0/ms/neighbors", "scene0/ms/forces", "scene0/ms/solve_VD", "scene0/ms/solve_PS",
-                "scene0/ms/pressure", "scene0/ms/integrate", "scene0/ms/total", "hparams/iterations_per_step"):
+                "scene0/ms/pressure", "scene0/ms/integrate", "scene0/ms/total", "summary/iterations_per_step"):
         assert tag in tags, tag
     for info in infos:
         s = info.step
@@ -44,11 +44,11 @@ def test_logged_scalars_equal_step_infos(tmp_path):
         assert scalar_map(acc, "scene0/density/error_max")[s] == pytest.approx(info.density_max[0] - 1, rel=1e-5, abs=1e-9)
         assert scalar_map(acc, "scene0/ms/total")[s] == pytest.approx(info.ms["total"], rel=1e-5)
     # convergence curves of the sampled steps (3 and 6): residual per iteration, readable as a curve
-    curve = acc.Scalars("scene0/convergence/VD/step0000003")
+    curve = acc.Scalars("scene0_convergence/VD/step0000003")
     assert [e.step for e in curve] == list(range(len(curve)))
     expected = infos[2].history["VD"]
     assert [e.value for e in curve] == pytest.approx([h[0] for h in expected], rel=1e-6)
-    assert "scene0/convergence/PS/step0000006" in tags and "scene0/convergence/VD/step0000004" not in tags
+    assert "scene0_convergence/PS/step0000006" in tags and "scene0_convergence/VD/step0000004" not in tags
     assert infos[3].history is None  # only sampled steps record it
     # histograms and images at their cadence
     assert {"scene0/hist/pressure", "scene0/hist/density", "scene0/hist/speed"} <= set(acc.Tags()["histograms"])

@@ -15,11 +15,11 @@ Tags, one group per scene of a batch (``scene0/``, ``scene1/``, ...):
 * ``sceneK/ms/<phase>``: wall time of neighbours, forces, each solve (``solve_VD`` ...),
   pressure (all solves with the operator build), integrate and total. Phases are timed for the
   whole batch, so every scene of a batch shows the same times.
-* ``sceneK/convergence/<solve>/step<N>``: residual per Jacobi iteration (x axis: iteration) of
+* ``sceneK_convergence/<solve>/step<N>``: residual per Jacobi iteration (x axis: iteration) of
   sampled steps, one curve per sampled step.
 * histograms ``sceneK/hist/{pressure,density,speed}``, image ``sceneK/speed``.
 * text ``config``, an HParams record (scene, source, tolerances, spacing, device, ...) with the
-  metrics ``hparams/iterations_per_step``, ``hparams/ms_per_step`` and ``hparams/volume_ratio``,
+  metrics ``summary/iterations_per_step``, ``summary/ms_per_step`` and ``summary/volume_ratio``,
   and a custom-scalars layout that puts the iteration counts of each solve side by side (runs
   with DI, VD and VD+PS overlay in it).
 
@@ -150,7 +150,7 @@ class TensorBoardLogger:
         self._hparams = hp
         from torch.utils.tensorboard.summary import hparams
 
-        metrics = {"hparams/iterations_per_step": 0.0, "hparams/ms_per_step": 0.0, "hparams/volume_ratio": 1.0}
+        metrics = {"summary/iterations_per_step": 0.0, "summary/ms_per_step": 0.0, "summary/volume_ratio": 1.0}
         exp, ssi, sei = hparams(hp, metrics)
         fw = self.writer._get_file_writer()
         for summary in (exp, ssi, sei):
@@ -201,7 +201,7 @@ class TensorBoardLogger:
         if info.history is not None and self._on(self.history_every, step):
             for k in range(sim.num_scenes):
                 for name, hist in info.history.items():
-                    tag = f"scene{k}/convergence/{name}/step{step:07d}"
+                    tag = f"scene{k}_convergence/{name}/step{step:07d}"
                     for it, values in enumerate(hist):
                         self._scalars({tag: values[k]}, it)
         if self._on(self.histograms_every, step):
@@ -269,9 +269,9 @@ class TensorBoardLogger:
         if self._steps == 0 or self._last is None:
             return
         self._scalars({
-            "hparams/iterations_per_step": self._totals["iterations"] / self._steps,
-            "hparams/ms_per_step": self._totals["ms"] / self._steps,
-            "hparams/volume_ratio": self._last.volume_ratio[0],
+            "summary/iterations_per_step": self._totals["iterations"] / self._steps,
+            "summary/ms_per_step": self._totals["ms"] / self._steps,
+            "summary/volume_ratio": self._last.volume_ratio[0],
         }, self._last.step)
 
     def flush(self):
