@@ -218,7 +218,7 @@ class _Grid:
         return torch.stack(starts, 1), torch.stack(counts, 1)
 
 
-def _cell_list(pos, radius, batch, domain, receivers=None, *, sub: int = 2, max_candidates: int = 1 << 22) -> Neighbors:
+def _cell_list(pos, radius, batch, domain, receivers=None, *, sub: int = 2, max_candidates: int = 1 << 20) -> Neighbors:
     n, d = pos.shape
     grid = _Grid(pos, radius, batch, domain, sub)
     periodic = domain.periodic if domain is not None else (False,) * d
