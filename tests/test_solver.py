@@ -452,3 +452,17 @@ def test_simulation_with_either_operator_layout(source):
     torch.testing.assert_close(runs[0].pos, runs[1].pos, rtol=0, atol=1e-10)
     with pytest.raises(ValueError, match="unknown operator layout"):
         Simulation(make_scene("dam_break_2d", spacing=0.1), operator="dense")
+
+
+def test_periodic_fluid_ignores_a_uniform_density_offset():
+    """A fully periodic fluid sampled 1 % under-dense: no pressure can change its mean density
+    (sum_i (A p)_i = 0), so the solve meets the mean-free part of the source and converges at
+    once instead of running to max_iter."""
+    scene = make_scene("shear_wave", spacing=0.1, v0=0.0)
+    sim = Simulation(scene, source="DI", dt=0.01)
+    sim.state.mass = sim.state.mass * 0.99
+    info = sim.step()
+    assert info.iterations["DI"][0] == 2 and info.residual["DI"][0] < 1e-12
+    assert sim.state.p.abs().max() < 1e-6 and sim.state.vel.abs().max() < 1e-12
+    # with walls the offset is real and is removed: a closed tank is not projected
+    assert Simulation(make_scene("dam_break_2d", spacing=0.1)).mean_free is None

@@ -17,7 +17,7 @@ from .jacobi import JacobiSettings, SolveInfo, relaxed_jacobi
 from .iisph import IISPHOperator
 from .kernels import get_kernel
 from .neighbors import find_neighbors
-from .ops import density, kernel_gradients, scatter_sum, velocity_gradient
+from .ops import density, kernel_gradients, scatter_sum, scene_mean, velocity_gradient
 from .scenes import Scene, make_scene
 from .source_terms import SOURCE_TERMS, get_source_term
 from .state import ParticleState
@@ -115,6 +115,13 @@ class StepProblem:
         """Relaxed Jacobi for ``A p = rhs``, warm-started from this solve's previous pressure."""
         sim = self.sim
         t0 = time.perf_counter()
+        if sim.mean_free is not None:
+            # a fully periodic fluid (no walls, no free surface): A has the constant vector in
+            # the null space of its transpose (sum_i (A p)_i = 0 for equal masses), so only the
+            # mean-free part of the source can be met; a uniform density offset of the
+            # sampling is left alone instead of stalling the solve at max_iter
+            mean = scene_mean(rhs, sim.state.batch, sim.num_scenes, self.fluid)
+            rhs = rhs - torch.where(sim.mean_free[sim.state.batch] & self.fluid, mean[sim.state.batch], torch.zeros_like(rhs))
         prev = sim.warm.get(name)
         p0 = sim.config.warm_start * prev if prev is not None else torch.zeros_like(rhs)
         p, info = relaxed_jacobi(
@@ -202,6 +209,8 @@ class Simulation:
         b = self.state.batch
         clamp = torch.tensor([s.clamp_pressure for s in scenes], device=self.device)
         self.clamp_mask = clamp[b] if bool(clamp.any()) else None
+        periodic_only = torch.tensor([(not s.clamp_pressure) and s.num_boundary == 0 for s in scenes], device=self.device)
+        self.mean_free = periodic_only if bool(periodic_only.any()) else None  # per scene
         self._box_lower = torch.tensor([s.domain.lower for s in scenes], dtype=dtype, device=self.device)
         self._box_upper = torch.tensor([s.domain.upper for s in scenes], dtype=dtype, device=self.device)
         self._on_exit = [s.on_exit for s in scenes]
