@@ -32,13 +32,13 @@ def spacing_of(args):
 def run(sim, t_end, record, *, every_t=0.0, label="", quiet=False):
     """Step ``sim`` to ``t_end``, calling ``record(sim, info)`` after the steps that reach
     each multiple of ``every_t`` (every step if 0). Stops early, with a note, on a blow-up."""
-    next_t = 0.0
+    next_t = sim.t + every_t if every_t > 0 else 0.0  # the start itself is the caller's to record
     t0 = time.perf_counter()
     last_print = 0.0
     status = "finished"
     while sim.t < t_end - 1e-9:
         try:
-            info = sim.step_until(min(t_end, next_t) if every_t > 0 and next_t > sim.t else t_end)
+            info = sim.step_until(min(t_end, next_t) if every_t > 0 else t_end)
         except ValueError as exc:
             status = f"stopped at t = {sim.t:.3f} s: {exc}"
             print(f"{label}: {status}", file=sys.stderr)

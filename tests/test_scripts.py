@@ -73,3 +73,47 @@ def test_tensorboard_docs_example_runs(tmp_path, monkeypatch):
     code = text.split("```python\n", 1)[1].split("```", 1)[0]
     exec(compile(code, "docs/tensorboard.md", "exec"), {})
     assert os.listdir(tmp_path / "runs" / "tb" / "mine")
+
+
+def test_repro_shear_wave_tiny(tmp_path):
+    run_script("repro_shear_wave.py", "--spacing", "0.1", "--t-end", "0.1", "--record-dt", "0.05",
+               "--profile-t", "0.05", "--out", str(tmp_path), "--quiet")
+    data = json.loads((tmp_path / "shear_wave.json").read_text())
+    assert set(data["runs"]) == {"DI", "VD", "VD+PS"}
+    for run in data["runs"].values():
+        assert run["status"] == "finished" and run["series"]["amplitude"][0] > 0.95
+        assert len(run["profile"]["vx"]) == 101
+    for name in ("shear_wave_profile.png", "shear_wave_amplitude.png", "shear_wave_density_max.png"):
+        assert (tmp_path / name).stat().st_size > 1000
+
+
+def test_repro_dam_break_tiny(tmp_path):
+    run_script("repro_dam_break_2d.py", "--spacing", "0.1", "--t-end", "0.06", "--record-dt", "0.03",
+               "--out", str(tmp_path), "--quiet")
+    data = json.loads((tmp_path / "dam_break_2d.json").read_text())
+    assert set(data["runs"]) == {"DI", "VD", "VD+PS"} and data["snapshot_times"] == [0.06]
+    assert all(abs(r["series"]["volume_ratio"][-1] - 1) < 0.05 for r in data["runs"].values())
+    for name in ("dam_break_2d_snapshots.png", "dam_break_2d_volume.png"):
+        assert (tmp_path / name).stat().st_size > 1000
+
+
+def test_repro_corner_dam_tiny(tmp_path):
+    run_script("repro_corner_dam_3d.py", "--spacing", "0.3", "--t-end", "0.03", "--sources", "DI,VD+PS,VD+PS@0.01",
+               "--out", str(tmp_path), "--quiet")
+    data = json.loads((tmp_path / "corner_dam_3d.json").read_text())
+    assert set(data["runs"]) == {"DI", "VD+PS", "VD+PS@0.01"}
+    vdps = data["runs"]["VD+PS"]["series"]["iterations"]
+    assert set(vdps) == {"VD", "PS"} and len(vdps["VD"]) == data["runs"]["VD+PS"]["steps"]
+    assert data["ratio_pressure_time_DI_over_VDPS"] > 0
+    for name in ("corner_dam_3d_iterations.png", "corner_dam_3d_pressure_time.png"):
+        assert (tmp_path / name).stat().st_size > 1000
+
+
+def test_repro_waterfall_tiny(tmp_path):
+    run_script("repro_waterfall.py", "--spacing", "0.1", "--t-end", "0.1", "--frame-dt", "0.05",
+               "--out", str(tmp_path), "--quiet")
+    frames = sorted(os.listdir(tmp_path / "waterfall"))
+    assert frames == ["frame_000.png", "frame_001.png", "frame_002.png"]
+    assert (tmp_path / "waterfall_sequence.png").exists()
+    data = json.loads((tmp_path / "waterfall.json").read_text())
+    assert data["status"] == "finished" and data["num_fluid"] > 0

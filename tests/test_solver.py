@@ -295,6 +295,8 @@ SCENE_CASES = [
     ("corner_dam_3d", dict(spacing=0.25)),
     ("hydrostatic", dict(dim=2, spacing=0.1)),
     ("hydrostatic", dict(dim=3, spacing=0.15)),
+    ("waterfall", dict(dim=2, spacing=0.1)),
+    ("waterfall", dict(dim=3, spacing=0.2)),
 ]
 
 

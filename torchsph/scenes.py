@@ -322,3 +322,59 @@ def _hydrostatic(dim, depth, width, spacing, wall_gap, g, dt):
         "hydrostatic", {}, dim, size, fluid, spacing, wall_gap, False, _gravity(dim, g),
         dt=dt if dt > 0 else _wave_dt(spacing, depth, g),
     )
+
+
+@register_scene(
+    "waterfall",
+    "a raised reservoir on a ledge empties over its edge into a basin, gravity (paper 5.4)",
+    (2, 3),
+    dim=(2, "2 or 3"),
+    basin_length=(3.0, "basin length along x (m)"),
+    basin_height=(1.5, "basin wall height (m)"),
+    depth=(0.6, "extent along z in 3D (m)"),
+    ledge_length=(1.0, "length of the ledge along x (m), from the left wall"),
+    ledge_height=(0.8, "height of the ledge top (m)"),
+    water_length=(0.8, "reservoir water length along x on the ledge (m)"),
+    water_height=(0.5, "reservoir water height above the ledge (m)"),
+    spacing=(0.04, "particle spacing h (m)"),
+    wall_gap=(0.0, GAP_DOC),
+    g=(G, "gravity (m/s^2)"),
+    cfl=(0.4, "CFL number of the default adaptive step"),
+    remove_outside=(True, "remove particles that leave the domain instead of stopping"),
+)
+def _waterfall(dim, basin_length, basin_height, depth, ledge_length, ledge_height, water_length, water_height,
+               spacing, wall_gap, g, cfl, remove_outside):
+    if dim not in (2, 3):
+        raise ValueError(f"parameter 'dim' of scene 'waterfall' must be 2 or 3, got {dim}")
+    if not 0 < ledge_length < basin_length or not 0 < ledge_height < basin_height:
+        raise ValueError("the ledge must be shorter and lower than the basin (ledge_length < basin_length, "
+                         "ledge_height < basin_height)")
+    gap = _resolve_gap(wall_gap, dim, spacing)
+    extra = (depth,) if dim == 3 else ()
+    # basin: floor and side walls, open top; ledge: a solid block against the left wall
+    basin = box_walls([0.0] * dim, [basin_length, basin_height, *extra], spacing, open_faces=[(1, 1)])
+    ledge_upper = [ledge_length, ledge_height] + ([depth] if dim == 3 else [])
+    ledge = box_walls([0.0] * dim, ledge_upper, spacing)
+    walls = torch.unique(torch.round(torch.cat([basin, ledge]) / (1e-6 * spacing)), dim=0) * (1e-6 * spacing)
+    nx = max(0, int(math.floor((min(water_length, ledge_length) - 2 * gap * spacing) / spacing + 1e-9)) + 1)
+    ny = _count(water_height, spacing)
+    counts = [nx, ny] + ([max(0, int(math.floor((depth - 2 * gap * spacing) / spacing + 1e-9)) + 1)] if dim == 3 else [])
+    origin = [gap * spacing, ledge_height + gap * spacing] + ([gap * spacing] if dim == 3 else [])
+    fluid = block(origin, counts, spacing)
+    margin = 4 * spacing
+    upper = [basin_length + margin, basin_height * 3] + ([depth + margin] if dim == 3 else [])
+    gravity = [Gravity([0.0, -g] + ([0.0] if dim == 3 else []))] if g != 0 else []
+    return Scene(
+        name="waterfall",
+        params={},
+        spacing=spacing,
+        domain=Domain([-margin] * dim, upper),
+        fluid_pos=fluid,
+        fluid_vel=torch.zeros_like(fluid),
+        boundary_pos=walls,
+        forces=gravity,
+        clamp_pressure=True,
+        cfl=cfl,
+        dt_max=_wave_dt(spacing, water_height, g),
+        on_exit="remove" if remove_outside else "error",
+    )

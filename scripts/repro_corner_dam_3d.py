@@ -1,0 +1,108 @@
+#!/usr/bin/env python
+"""Paper section 5.3 (figs. 9-12): corner breaking dam in 3D, DI against VD+PS.
+
+A cube of water of 3 m^3 in the corner of a closed 3 x 3 x 3 m box, gravity. Writes the
+iterations per step (VD and PS stacked for VD+PS, and DI), the pressure computation time per
+step, and the totals with the ratio DI / VD+PS (the paper: 1.6, and fewer total iterations for
+VD+PS at every step), as PNG figures and JSON. ``--variants`` adds runs with other VD
+tolerances (the paper's "0.01" read literally is ``VD+PS@0.01``), and VD for its volume loss.
+
+    python scripts/repro_corner_dam_3d.py                  # spacing 0.1 (2,744 particles), 2 s
+    python scripts/repro_corner_dam_3d.py --fine           # spacing 0.05 (22,000 particles)
+    python scripts/repro_corner_dam_3d.py --sources DI,VD+PS,VD+PS@0.01,VD
+    python scripts/repro_corner_dam_3d.py --t-end 0.02 --spacing 0.3 --out /tmp/x   # smoke test
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import _repro
+
+from torchsph import Simulation, make_scene
+
+
+def parse_variant(name):
+    """``"VD+PS@0.01"`` -> ("VD+PS", {"tol_vd": 0.01})."""
+    if "@" in name:
+        source, tol = name.split("@", 1)
+        return source, {"tol_vd": float(tol)}
+    return name, None
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    _repro.add_common(ap, spacing=0.1, fine=0.05, t_end=2.0)
+    ap.set_defaults(sources="DI,VD+PS")
+    ap.add_argument("--dt", type=float, default=None, help="fixed step (s); default the scene's CFL step")
+    args = ap.parse_args(argv)
+    h = _repro.spacing_of(args)
+    results = {"spacing": h, "t_end": args.t_end, "runs": {}}
+    for name in args.sources.split(","):
+        source, solver = parse_variant(name)
+        scene = make_scene("corner_dam_3d", spacing=h)
+        sim = Simulation(scene, source=source, solver=solver, dt=args.dt)
+        series = {"t": [], "dt": [], "iterations": {}, "ms_pressure": [], "ms_total": [], "volume_ratio": [],
+                  "density_error_avg": []}
+
+        def record(s, info):
+            series["t"].append(s.t)
+            series["dt"].append(info.dt)
+            for solve, its in info.iterations.items():
+                series["iterations"].setdefault(solve, []).append(its[0])
+            series["ms_pressure"].append(info.ms["pressure"])
+            series["ms_total"].append(info.ms["total"])
+            series["volume_ratio"].append(info.volume_ratio[0])
+            series["density_error_avg"].append(info.density_error_avg[0])
+
+        status, wall = _repro.run(sim, args.t_end, record, label=f"corner dam {name}", quiet=args.quiet)
+        its_total = sum(sum(v) for v in series["iterations"].values())
+        results["runs"][name] = dict(
+            series=series, status=status, wall_s=wall, steps=sim.step_count, num_fluid=scene.num_fluid,
+            num_boundary=scene.num_boundary, iterations_total=its_total,
+            iterations_per_step=its_total / max(sim.step_count, 1),
+            pressure_ms_total=sum(series["ms_pressure"]),
+        )
+    runs = results["runs"]
+    if "DI" in runs and "VD+PS" in runs:
+        results["ratio_pressure_time_DI_over_VDPS"] = runs["DI"]["pressure_ms_total"] / runs["VD+PS"]["pressure_ms_total"]
+        results["ratio_iterations_DI_over_VDPS"] = runs["DI"]["iterations_total"] / runs["VD+PS"]["iterations_total"]
+    path = _repro.save_json(results, args.out, "corner_dam_3d.json")
+
+    plt = _repro.pyplot()
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    for name, run in runs.items():
+        s = run["series"]
+        if set(s["iterations"]) == {"VD", "PS"}:
+            ax.stackplot(s["t"], s["iterations"]["VD"], s["iterations"]["PS"], alpha=0.35 if "@" in name else 0.6,
+                         labels=[f"{name}: VD iterations", f"{name}: PS iterations"])
+        else:
+            for solve, its in s["iterations"].items():
+                ax.plot(s["t"], its, lw=0.8, label=f"{name}: {solve} iterations", color=_repro.COLOURS.get(name))
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("iterations per step")
+    ax.legend(fontsize=7)
+    ax.set_title(f"corner breaking dam, spacing {h:g} m", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(f"{args.out}/corner_dam_3d_iterations.png", dpi=110)
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    for name, run in runs.items():
+        ax.plot(run["series"]["t"], run["series"]["ms_pressure"], lw=0.8, label=name, color=_repro.COLOURS.get(name))
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("pressure computation per step (ms)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(f"{args.out}/corner_dam_3d_pressure_time.png", dpi=110)
+    plt.close("all")
+    for name, run in runs.items():
+        print(f"{name}: {run['steps']} steps, {run['iterations_per_step']:.2f} iterations/step, pressure "
+              f"{run['pressure_ms_total'] / 1e3:.1f} s, volume ratio {run['series']['volume_ratio'][-1]:.4f}, "
+              f"{run['status']}, {run['wall_s']:.0f} s")
+    if "ratio_pressure_time_DI_over_VDPS" in results:
+        print(f"DI / VD+PS: pressure time {results['ratio_pressure_time_DI_over_VDPS']:.2f}, "
+              f"iterations {results['ratio_iterations_DI_over_VDPS']:.2f} (paper: 1.6)")
+    print(f"raw numbers: {path}")
+
+
+if __name__ == "__main__":
+    main()
