@@ -35,11 +35,15 @@ def main(argv=None):
     _repro.add_common(ap, spacing=0.1, fine=0.05, t_end=2.0)
     ap.set_defaults(sources="DI,VD+PS")
     ap.add_argument("--dt", type=float, default=None, help="fixed step (s); default the scene's CFL step")
+    ap.add_argument("--residual", default="mean", choices=["mean", "max"],
+                    help="residual norm of the stopping test (the paper's 3D comparison uses the max)")
+    ap.add_argument("--name", default="corner_dam_3d", help="file name stem of the outputs")
     args = ap.parse_args(argv)
     h = _repro.spacing_of(args)
-    results = {"spacing": h, "t_end": args.t_end, "runs": {}}
+    results = {"spacing": h, "t_end": args.t_end, "residual": args.residual, "runs": {}}
     for name in args.sources.split(","):
         source, solver = parse_variant(name)
+        solver = dict(solver or {}, residual=args.residual)
         scene = make_scene("corner_dam_3d", spacing=h)
         sim = Simulation(scene, source=source, solver=solver, dt=args.dt)
         series = {"t": [], "dt": [], "iterations": {}, "ms_pressure": [], "ms_total": [], "volume_ratio": [],
@@ -67,7 +71,7 @@ def main(argv=None):
     if "DI" in runs and "VD+PS" in runs:
         results["ratio_pressure_time_DI_over_VDPS"] = runs["DI"]["pressure_ms_total"] / runs["VD+PS"]["pressure_ms_total"]
         results["ratio_iterations_DI_over_VDPS"] = runs["DI"]["iterations_total"] / runs["VD+PS"]["iterations_total"]
-    path = _repro.save_json(results, args.out, "corner_dam_3d.json")
+    path = _repro.save_json(results, args.out, f"{args.name}.json")
 
     plt = _repro.pyplot()
     fig, ax = plt.subplots(figsize=(7, 3.8))
@@ -82,9 +86,9 @@ def main(argv=None):
     ax.set_xlabel("t (s)")
     ax.set_ylabel("iterations per step")
     ax.legend(fontsize=7)
-    ax.set_title(f"corner breaking dam, spacing {h:g} m", fontsize=9)
+    ax.set_title(f"corner breaking dam, spacing {h:g} m, {args.residual} residual", fontsize=9)
     fig.tight_layout()
-    fig.savefig(f"{args.out}/corner_dam_3d_iterations.png", dpi=110)
+    fig.savefig(f"{args.out}/{args.name}_iterations.png", dpi=110)
     fig, ax = plt.subplots(figsize=(7, 3.8))
     for name, run in runs.items():
         ax.plot(run["series"]["t"], run["series"]["ms_pressure"], lw=0.8, label=name, color=_repro.COLOURS.get(name))
@@ -92,7 +96,7 @@ def main(argv=None):
     ax.set_ylabel("pressure computation per step (ms)")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(f"{args.out}/corner_dam_3d_pressure_time.png", dpi=110)
+    fig.savefig(f"{args.out}/{args.name}_pressure_time.png", dpi=110)
     plt.close("all")
     for name, run in runs.items():
         print(f"{name}: {run['steps']} steps, {run['iterations_per_step']:.2f} iterations/step, pressure "

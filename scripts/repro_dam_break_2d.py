@@ -1,8 +1,9 @@
 #!/usr/bin/env python
 """Paper section 5.2 (figs. 6-8): 2D breaking dam with DI, VD and VD+PS.
 
-A 0.6 x 1.2 m water column against the left wall of a 3.22 m tank (open top), gravity, no
-viscosity. Writes snapshots at t = 0.74, 3.56 and 5.0 s side by side (rows: times, columns:
+A 0.6 x 1.2 m water column against the left wall of a 3.22 x 2 m tank (closed by a lid, so that
+the run-up at the right wall cannot leave the tank; ``--open-top`` for an open one), gravity,
+no viscosity. Writes snapshots at t = 0.74, 3.56 and 5.0 s side by side (rows: times, columns:
 source terms; colour: speed), and the volume (sum m / max(rho, rho0) over its initial value)
 and the mean density against time, as PNG figures and JSON.
 
@@ -29,21 +30,23 @@ def main(argv=None):
     _repro.add_common(ap, spacing=0.03, fine=0.01, t_end=5.0)
     ap.add_argument("--record-dt", type=float, default=0.02)
     ap.add_argument("--tol-vd", type=float, default=None, help="VD tolerance (default: the solver's)")
+    ap.add_argument("--open-top", action="store_true",
+                    help="no lid: water that runs up over the 2 m walls is lost (removed), as in an open tank")
     args = ap.parse_args(argv)
     h = _repro.spacing_of(args)
     snaps_t = [t for t in SNAPSHOTS if t <= args.t_end + 1e-9] or [args.t_end]
-    results = {"spacing": h, "t_end": args.t_end, "snapshot_times": snaps_t, "runs": {}}
+    results = {"spacing": h, "t_end": args.t_end, "snapshot_times": snaps_t, "closed": not args.open_top, "runs": {}}
     images = {}
     solver = {"tol_vd": args.tol_vd} if args.tol_vd else None
     for source in args.sources.split(","):
-        scene = make_scene("dam_break_2d", spacing=h, remove_outside=True)
+        scene = make_scene("dam_break_2d", spacing=h, remove_outside=True, closed=not args.open_top)
         sim = Simulation(scene, source=source, solver=solver)
         n0 = scene.num_fluid
         series = {"t": [], "volume_ratio": [], "mean_density": [], "density_error_avg": [], "iterations": [],
                   "num_fluid": []}
         snaps = {}
         lo = list(scene.boundary_pos.min(0).values - h)
-        hi = [float(scene.boundary_pos[:, 0].max()) + h, 1.6]
+        hi = [float(scene.boundary_pos[:, 0].max()) + h, float(scene.boundary_pos[:, 1].max()) + h]
 
         def record(s, info):
             st = s.state

@@ -7,7 +7,7 @@ them. Parametric in spacing: a few thousand particles here, about a million on a
 
     python scripts/repro_waterfall.py                                    # 2D, spacing 0.015
     python scripts/repro_waterfall.py --dim 3 --spacing 0.06 --t-end 2   # 3D, ~9k particles
-    python scripts/repro_waterfall.py --dim 3 --spacing 0.0058 --device cuda --count   # ~1.1 M
+    python scripts/repro_waterfall.py --dim 3 --spacing 0.006 --device cuda --count    # 1.07 M
 """
 
 from __future__ import annotations

@@ -358,7 +358,8 @@ def test_cfl_time_step():
 def test_run_lands_on_t_end():
     sim = Simulation(make_scene("shear_wave", spacing=0.1), dt=0.03)
     infos = sim.run(0.1)
-    assert sim.t == pytest.approx(0.1) and len(infos) == 4 and infos[-1].dt == pytest.approx(0.01)
+    # 0.03, 0.03, then the remaining 0.04 in two equal steps: no sliver of a step at the end
+    assert sim.t == pytest.approx(0.1) and [round(i.dt, 12) for i in infos] == [0.03, 0.03, 0.02, 0.02]
 
 
 # ------------------------------------------------------------------------------ bad input
@@ -468,3 +469,26 @@ def test_periodic_fluid_ignores_a_uniform_density_offset():
     assert sim.state.p.abs().max() < 1e-6 and sim.state.vel.abs().max() < 1e-12
     # with walls the offset is real and is removed: a closed tank is not projected
     assert Simulation(make_scene("dam_break_2d", spacing=0.1)).mean_free is None
+
+
+def test_max_residual_norm():
+    """With the max norm every particle's residual is below the tolerance, not only the mean."""
+    g = torch.Generator().manual_seed(2)
+    n = 30
+    M = torch.rand(n, n, generator=g, dtype=torch.float64) * 0.1
+    M = -(M + M.T) / 2
+    M.fill_diagonal_(0)
+    A = M - torch.diag(M.abs().sum(1) * 2)
+    rhs = torch.randn(n, generator=g, dtype=torch.float64)
+    kw = dict(mask=torch.ones(n, dtype=torch.bool), batch=torch.zeros(n, dtype=torch.long), num_scenes=1)
+    p_mean, i_mean = relaxed_jacobi(lambda x: A @ x, A.diag(), rhs, torch.zeros(n, dtype=torch.float64),
+                                    JacobiSettings(tol=1e-3, max_iter=1000), **kw)
+    p_max, i_max = relaxed_jacobi(lambda x: A @ x, A.diag(), rhs, torch.zeros(n, dtype=torch.float64),
+                                  JacobiSettings(tol=1e-3, max_iter=1000, norm="max"), **kw)
+    assert (rhs - A @ p_max).abs().max() <= 1e-3 < (rhs - A @ p_mean).abs().max()
+    assert i_max.iterations[0] > i_mean.iterations[0]
+    with pytest.raises(ValueError, match="unknown residual norm 'l2'"):
+        JacobiSettings(tol=1e-3, norm="l2")
+    sim = Simulation(make_scene("dam_break_2d", spacing=0.1), solver={"residual": "max"})
+    info = sim.step()
+    assert info.residual["VD"][0] <= 1e-4

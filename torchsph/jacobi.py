@@ -24,8 +24,11 @@ class JacobiSettings:
     omega: float = 0.5  # relaxation factor
     min_iter: int = 2  # iterations always run
     max_iter: int = 100  # iterations at most (a scene that hits it is reported unconverged)
+    norm: str = "mean"  # "mean" or "max" of |residual| / scale over the scene's rows
 
     def __post_init__(self):
+        if self.norm not in ("mean", "max"):
+            raise ValueError(f"unknown residual norm {self.norm!r}; valid norms are: 'max', 'mean'")
         if not (self.tol > 0):
             raise ValueError(f"solver tolerance must be > 0, got {self.tol!r}")
         if not (0 < self.omega <= 1):
@@ -68,7 +71,7 @@ def relaxed_jacobi(
         rhs, p0: right-hand side and start value ``[N]``.
         mask: rows that are unknowns ``[N]`` (other rows stay 0).
         batch, num_scenes: scene of each row, for the per-scene convergence test.
-        scale: the residual is measured as ``mean over mask of |r_i| / scale``.
+        scale: the residual is measured as ``mean (or max, settings.norm) over mask of |r_i| / scale``.
         clamp: rows ``[N]`` constrained to ``p >= 0`` (free surface). A clamped row at ``p = 0``
             whose residual asks for a negative value (``r_i > 0``) counts as converged (0).
     Returns:
@@ -89,7 +92,10 @@ def relaxed_jacobi(
         err_i = torch.where(valid, r.abs(), torch.zeros_like(r))
         if clamp is not None:
             err_i = torch.where(clamp & (p <= 0) & (r > 0), torch.zeros_like(err_i), err_i)
-        err = scatter_sum(err_i, batch, num_scenes) / count
+        if settings.norm == "mean":
+            err = scatter_sum(err_i, batch, num_scenes) / count
+        else:
+            err = err_i.new_zeros(num_scenes).scatter_reduce(0, batch, err_i, "amax") / scale
         if record_history:
             history.append(err)
         done = ((err <= settings.tol) & (iterations >= settings.min_iter)) | (iterations >= settings.max_iter)

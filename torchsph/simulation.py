@@ -37,6 +37,7 @@ class SolverConfig:
     min_iter: int = 2  # iterations always run (SPlisHSPlasH's default)
     max_iter: int = 100
     warm_start: float = 0.5  # each solve starts from warm_start * its pressure of the previous step
+    residual: str = "mean"  # "mean" or "max" over the fluid of |s_i - (A p)_i| / rho0
     record_history: bool = False  # keep the residual of every iteration (SolveInfo.history)
 
     @classmethod
@@ -55,7 +56,8 @@ class SolverConfig:
 
     def settings(self, solve: str) -> JacobiSettings:
         tol = {"DI": self.tol_di, "VD": self.tol_vd, "PS": self.tol_ps}[solve]
-        return JacobiSettings(tol=tol, omega=self.omega, min_iter=self.min_iter, max_iter=self.max_iter)
+        return JacobiSettings(tol=tol, omega=self.omega, min_iter=self.min_iter, max_iter=self.max_iter,
+                              norm=self.residual)
 
 
 @dataclass
@@ -429,11 +431,17 @@ class Simulation:
         return infos
 
     def step_until(self, t_end: float) -> StepInfo:
-        """One step, shortened if needed so as not to pass ``t_end``."""
+        """One step towards ``t_end`` that does not pass it. Within two steps of ``t_end`` the
+        remaining time is split into two equal steps, so that landing on ``t_end`` never takes a
+        sliver of a step (a DI-type solve removes a density error within one step, so a tiny
+        step means a huge pressure and velocity kick)."""
         saved = (self.fixed_dt, self.cfl, self.dt_max)
         dt = self.time_step()
-        if self.t + dt > t_end:
-            self.fixed_dt, self.cfl = t_end - self.t, None
+        remaining = t_end - self.t
+        if remaining <= dt * (1 + 1e-9):
+            self.fixed_dt, self.cfl = remaining, None
+        elif remaining < 2 * dt:
+            self.fixed_dt, self.cfl = 0.5 * remaining, None
         try:
             return self.step()
         finally:
