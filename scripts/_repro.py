@@ -12,7 +12,7 @@ sys.path.insert(0, ROOT)
 
 FIGURES = os.path.join(ROOT, "docs", "figures")
 SOURCES = ("DI", "VD", "VD+PS")
-COLOURS = {"DI": "#d62728", "VD": "#1f77b4", "VD+PS": "#2ca02c"}
+COLOURS = {"DI": "#d62728", "VD": "#1f77b4", "VD+PS": "#2ca02c", "VD+PS@0.01": "#9467bd"}
 
 
 def add_common(ap, *, spacing, fine, t_end):
