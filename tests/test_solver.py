@@ -297,6 +297,10 @@ SCENE_CASES = [
     ("hydrostatic", dict(dim=3, spacing=0.15)),
     ("waterfall", dict(dim=2, spacing=0.1)),
     ("waterfall", dict(dim=3, spacing=0.2)),
+    ("drop", dict(dim=2, spacing=0.08)),
+    ("drop", dict(dim=3, spacing=0.12)),
+    ("periodic_box", dict(dim=2, spacing=0.1)),
+    ("periodic_box", dict(dim=3, spacing=0.2)),
 ]
 
 
@@ -492,3 +496,21 @@ def test_max_residual_norm():
     sim = Simulation(make_scene("dam_break_2d", spacing=0.1), solver={"residual": "max"})
     info = sim.step()
     assert info.residual["VD"][0] <= 1e-4
+
+
+def test_remove_scenes_from_a_batch():
+    scenes = [make_scene("dam_break_2d", spacing=0.1, width=w) for w in (0.3, 0.5, 0.6)]
+    together = Simulation(scenes, source="VD+PS", dt=0.005)
+    alone = Simulation(scenes[2], source="VD+PS", dt=0.005)
+    for _ in range(3):
+        together.step()
+        alone.step()
+    together.remove_scenes([0, 1])
+    assert together.num_scenes == 1 and together.state.batch.max() == 0
+    for _ in range(3):
+        info = together.step()
+        alone.step()
+    torch.testing.assert_close(together.state.pos, alone.state.pos, rtol=0, atol=1e-10)
+    assert len(info.vmax) == 1
+    with pytest.raises(ValueError, match="every scene"):
+        together.remove_scenes([0])

@@ -58,6 +58,26 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("--history-every", type=int, default=50, help="steps between convergence curves (0: off)")
     tb.add_argument("--png", action="store_true", help="also save the pictures as PNG files in OUT/images")
     sub.add_parser("scenes", help="list the scenes and their parameters")
+    from .datagen import FAMILIES, FORMATS
+
+    gen = sub.add_parser("generate", help="training data for learned simulators (LagrangeBench, GNS or native)")
+    gen.add_argument("family", help=f"scene family: {', '.join(sorted(FAMILIES))}")
+    gen.add_argument("--out", required=True, help="output folder (rerun the same command to resume)")
+    gen.add_argument("--train", type=int, default=10)
+    gen.add_argument("--valid", type=int, default=2)
+    gen.add_argument("--test", type=int, default=2)
+    gen.add_argument("--frames", type=int, default=50, help="stored frames per trajectory")
+    gen.add_argument("--write-every", type=int, default=5, help="solver steps between stored frames")
+    gen.add_argument("--dt", type=float, default=0.002, help="solver time step (s)")
+    gen.add_argument("--spacing", type=float, help="particle spacing (default: the family's)")
+    gen.add_argument("--source", default="VD+PS")
+    gen.add_argument("--batch", type=int, default=4, help="trajectories simulated at once")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--format", default="lagrangebench", choices=list(FORMATS))
+    gen.add_argument("--device", default="cpu")
+    gen.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    gen.add_argument("--relax-steps", type=int, default=0, help="damped steps before the first frame")
+    gen.add_argument("--quiet", action="store_true")
     return ap
 
 
@@ -69,6 +89,26 @@ def main(argv=None) -> int:
 
     if args.command == "scenes":
         print(describe_scenes())
+        return 0
+    if args.command == "generate":
+        from .datagen import GenerateConfig, generate
+
+        try:
+            cfg = GenerateConfig(
+                family=args.family, train=args.train, valid=args.valid, test=args.test, frames=args.frames,
+                write_every=args.write_every, dt=args.dt, spacing=args.spacing, source=args.source, batch=args.batch,
+                seed=args.seed, format=args.format, device=args.device, dtype=args.dtype, relax_steps=args.relax_steps,
+            )
+            summary = generate(cfg, args.out, progress=not args.quiet)
+        except KeyboardInterrupt:
+            print(f"interrupted; rerun the same command to resume into {os.path.abspath(args.out)}", file=sys.stderr)
+            return 130
+        except (ValueError, RuntimeError) as exc:
+            print(f"torchsph: error: {exc}", file=sys.stderr)
+            return 2
+        if summary is not None:  # rank 0
+            print(f"done: kept {summary['kept']}, quarantined {len(summary['quarantined'])}, "
+                  f"{summary['wall_s']:.1f} s; {args.format} data in {os.path.abspath(args.out)}")
         return 0
     from .runner import run_to_directory
     from .simulation import Simulation

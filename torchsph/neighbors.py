@@ -159,7 +159,7 @@ class _Grid:
         key = batch.clone() if batch is not None else torch.zeros(n, dtype=torch.long, device=dev)
         for c, m in zip(coords, ncell):
             key = key * m + c
-        self.sorted_key, self.perm = torch.sort(key)
+        self.sorted_key, self.perm = torch.sort(key, stable=True)  # stable: same order in any batch
         self.dense = cells <= 8 * n + 4096
         if self.dense:
             counts = torch.bincount(key, minlength=cells)

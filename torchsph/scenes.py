@@ -18,6 +18,7 @@ closed or periodic domains).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from dataclasses import dataclass, field
 from typing import Callable, Dict, List, Optional, Tuple
@@ -268,13 +269,19 @@ def _shear_wave(L, v0, spacing, dt):
     g=(G, "gravity (m/s^2)"),
     cfl=(0.4, "CFL number of the default adaptive step"),
     remove_outside=(False, "remove particles that leave the domain instead of stopping"),
+    offset=(0.0, "distance of the column from the left wall (m)"),
 )
-def _dam_break_2d(width, height, tank_length, tank_height, closed, spacing, wall_gap, g, cfl, remove_outside):
-    return _tank(
+def _dam_break_2d(width, height, tank_length, tank_height, closed, spacing, wall_gap, g, cfl, remove_outside, offset):
+    if not 0 <= offset <= tank_length - width:
+        raise ValueError(f"parameter 'offset' of scene 'dam_break_2d' must lie in [0, tank_length - width], got {offset}")
+    scene = _tank(
         "dam_break_2d", {}, 2, (tank_length, tank_height), (width, height), spacing, wall_gap, closed,
         _gravity(2, g), cfl=cfl, dt_max=_wave_dt(spacing, height, g),
         on_exit="remove" if remove_outside else "error",
     )
+    if offset > 0:
+        scene.fluid_pos[:, 0] += offset
+    return scene
 
 
 @register_scene(
@@ -377,4 +384,96 @@ def _waterfall(dim, basin_length, basin_height, depth, ledge_length, ledge_heigh
         cfl=cfl,
         dt_max=_wave_dt(spacing, water_height, g),
         on_exit="remove" if remove_outside else "error",
+    )
+
+
+@register_scene(
+    "drop",
+    "a block of water dropped into a pool in an open tank, gravity",
+    (2, 3),
+    dim=(2, "2 or 3"),
+    width=(1.0, "tank width (m), along x (and z in 3D)"),
+    pool_depth=(0.3, "depth of the pool (m)"),
+    block=(0.25, "side of the dropped block (m)"),
+    block_x=(0.5, "centre of the block along x (m); in 3D also along z"),
+    drop_height=(0.5, "height of the block's bottom above the pool surface (m)"),
+    spacing=(0.025, "particle spacing h (m)"),
+    wall_gap=(0.0, GAP_DOC),
+    g=(G, "gravity (m/s^2)"),
+    cfl=(0.4, "CFL number of the default adaptive step"),
+    remove_outside=(False, "remove particles that leave the domain instead of stopping"),
+)
+def _drop(dim, width, pool_depth, block, block_x, drop_height, spacing, wall_gap, g, cfl, remove_outside):
+    if dim not in (2, 3):
+        raise ValueError(f"parameter 'dim' of scene 'drop' must be 2 or 3, got {dim}")
+    if not block / 2 <= block_x <= width - block / 2:
+        raise ValueError("parameter 'block_x' of scene 'drop' must keep the block inside the tank")
+    height = pool_depth + drop_height + block + 0.5
+    size = (width, height) if dim == 2 else (width, height, width)
+    pool_size = (width, pool_depth) if dim == 2 else (width, pool_depth, width)
+    scene = _tank("drop", {}, dim, size, pool_size, spacing, wall_gap, False, _gravity(dim, g), cfl=cfl,
+                  dt_max=_wave_dt(spacing, pool_depth + drop_height + block, g),
+                  on_exit="remove" if remove_outside else "error")
+    n = max(1, _count(block, spacing))
+    lo = [block_x - block / 2, pool_depth + drop_height] + ([block_x - block / 2] if dim == 3 else [])
+    blob = block_(lo, n, dim, spacing)
+    # keep the two axes that are not vertical in the order x, y(, z)
+    scene.fluid_pos = torch.cat([scene.fluid_pos, blob])
+    scene.fluid_vel = torch.zeros_like(scene.fluid_pos)
+    return scene
+
+
+def block_(lower, n, dim, spacing):
+    return block([lower[0] + 0.5 * spacing, lower[1] + 0.5 * spacing] + ([lower[2] + 0.5 * spacing] if dim == 3 else []),
+                 [n] * dim, spacing)
+
+
+@register_scene(
+    "periodic_box",
+    "periodic square or cube with a random smooth divergence-free velocity, no gravity (TGV-like)",
+    (2, 3),
+    dim=(2, "2 or 3"),
+    L=(1.0, "side of the periodic box (m)"),
+    amplitude=(1.0, "largest initial speed (m/s)"),
+    modes=(3, "largest wavenumber of the random velocity field"),
+    seed=(0, "seed of the random velocity field"),
+    spacing=(0.04, "particle spacing h (m)"),
+    dt=(0.0, "fixed time step (s); 0: 0.25 h / amplitude"),
+)
+def _periodic_box(dim, L, amplitude, modes, seed, spacing, dt):
+    if dim not in (2, 3):
+        raise ValueError(f"parameter 'dim' of scene 'periodic_box' must be 2 or 3, got {dim}")
+    n = _count(L, spacing)
+    if n < 4:
+        raise ValueError(f"periodic_box needs at least 4 particles per side: spacing {spacing:g} is too large for L = {L:g}")
+    h = L / n
+    pos = lattice([0.0] * dim, [L] * dim, h)
+    gen = torch.Generator().manual_seed(int(seed))
+    # velocity = curl of a random periodic vector potential (a stream function in 2D): divergence-free
+    ks = [k for k in itertools.product(range(-modes, modes + 1), repeat=dim) if 0 < sum(x * x for x in k) <= modes**2]
+    vel = torch.zeros_like(pos)
+    for k in ks:
+        kv = torch.tensor(k, dtype=torch.float64) * (2 * math.pi / L)
+        phase = pos @ kv + 2 * math.pi * torch.rand((), generator=gen, dtype=torch.float64)
+        weight = torch.randn((), generator=gen, dtype=torch.float64) / float(kv.norm()) ** 2
+        if dim == 2:  # psi = w cos(k.x + phi); v = (dpsi/dy, -dpsi/dx)
+            grad = -weight * torch.sin(phase).unsqueeze(1) * kv
+            vel += torch.stack([grad[:, 1], -grad[:, 0]], 1)
+        else:  # A = a w cos(k.x + phi), a a random direction; v = curl A = grad(psi) x a
+            a = torch.randn(3, generator=gen, dtype=torch.float64)
+            grad = -weight * torch.sin(phase).unsqueeze(1) * kv
+            vel += torch.cross(grad, a.expand_as(grad), dim=1)
+    vmax = vel.norm(dim=1).max()
+    vel = vel * (amplitude / vmax) if vmax > 0 else vel
+    return Scene(
+        name="periodic_box",
+        params={},
+        spacing=h,
+        domain=Domain([0.0] * dim, [L] * dim, periodic=[True] * dim),
+        fluid_pos=pos,
+        fluid_vel=vel,
+        boundary_pos=torch.empty((0, dim), dtype=torch.float64),
+        forces=[],
+        clamp_pressure=False,
+        dt=dt if dt > 0 else 0.25 * h / max(amplitude, 1e-12),
     )

@@ -348,6 +348,34 @@ class Simulation:
         cmax = torch.zeros(B, dtype=st.pos.dtype, device=st.pos.device).scatter_reduce(0, b, counts * fl, "amax")
         return mean, cmax
 
+    def remove_scenes(self, drop) -> None:
+        """Take the scenes ``drop`` (indices) out of the batch; the others go on unchanged and
+        are renumbered in order (used to quarantine a blown-up trajectory of a batch)."""
+        drop = sorted({int(k) for k in drop})
+        if not drop:
+            return
+        keep_scene = torch.ones(self.num_scenes, dtype=torch.bool, device=self.device)
+        keep_scene[drop] = False
+        if not bool(keep_scene.any()):
+            raise ValueError("remove_scenes would remove every scene of the batch")
+        st = self.state
+        keep = keep_scene[st.batch]
+        new_id = torch.cumsum(keep_scene.long(), 0) - 1
+        self.state = st.index(keep)
+        self.state.batch = new_id[self.state.batch]
+        self.warm = {k: v[keep] for k, v in self.warm.items()}
+        if self.clamp_mask is not None:
+            self.clamp_mask = self.clamp_mask[keep]
+        if self.mean_free is not None:
+            self.mean_free = self.mean_free[keep_scene]
+        self._box_lower, self._box_upper = self._box_lower[keep_scene], self._box_upper[keep_scene]
+        self.initial_volume = self.initial_volume[keep_scene]
+        kept = [k for k in range(self.num_scenes) if k not in drop]
+        self.scenes = [self.scenes[k] for k in kept]
+        self._on_exit = [self._on_exit[k] for k in kept]
+        self._same_forces = all(sc.forces == self.scenes[0].forces for sc in self.scenes)
+        self.num_scenes = len(self.scenes)
+
     def _handle_exits(self):
         st = self.state
         lo, hi = self._box_lower[st.batch], self._box_upper[st.batch]

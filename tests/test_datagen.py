@@ -1,0 +1,227 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from torchsph.datagen import (FAMILIES, Family, GenerateConfig, TrajectoryDataset, generate, register_family,
+                              shard_path)
+
+h5py = pytest.importorskip("h5py")
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+TINY = dict(family="dam_break_2d", train=3, valid=1, test=1, frames=4, write_every=2, dt=0.004, spacing=0.1, batch=2)
+
+
+def make(tmp_path, name="data", **kw):
+    cfg = GenerateConfig(**{**TINY, **kw})
+    out = str(tmp_path / name)
+    return cfg, out, generate(cfg, out, progress=False)
+
+
+def shard(out, split, i):
+    with np.load(shard_path(out, split, i)) as z:
+        return {k: z[k] for k in z.files}
+
+
+@pytest.mark.parametrize("fmt", ["lagrangebench", "gns", "native"])
+def test_round_trip(tmp_path, fmt):
+    cfg, out, summary = make(tmp_path, format=fmt)
+    assert summary["kept"] == {"train": 3, "valid": 1, "test": 1}
+    ds = TrajectoryDataset(out, "train", input_seq_length=2)
+    assert len(ds) == 3 * (4 - 2)
+    window, target, kind = ds[1]  # trajectory 0, frames 1-2 -> 3
+    sh = shard(out, "train", 0)
+    np.testing.assert_array_equal(window.numpy(), sh["position"][1:3])
+    np.testing.assert_array_equal(target.numpy(), sh["position"][3])
+    fluid_type = {"lagrangebench": 0, "gns": 5, "native": 0}[fmt]
+    assert ((kind.numpy() == fluid_type) == (sh["kind"] == 0)).all()
+    assert window.dtype == torch.float32 and window.shape == (2, sh["kind"].shape[0], 2)
+
+
+def test_lagrangebench_layout_and_metadata(tmp_path):
+    cfg, out, _ = make(tmp_path)
+    with h5py.File(os.path.join(out, "train.h5"), "r") as f:  # the way LagrangeBench reads it
+        assert sorted(f.keys()) == ["00000", "00001", "00002"]
+        g = f["00001"]
+        assert set(g.keys()) == {"particle_type", "position"}
+        pos = g["position"]
+        assert pos.dtype == np.float32 and pos.compression == "gzip" and pos.shape[0] == 4 and pos.shape[2] == 2
+        assert pos.shape[1] == g["particle_type"].shape[0]
+        np.testing.assert_array_equal(pos[:], shard(out, "train", 1)["position"])
+    meta = json.load(open(os.path.join(out, "metadata.json")))
+    for key in ("case", "solver", "dim", "dx", "dt", "write_every", "t_end", "sequence_length_train",
+                "sequence_length_test", "num_trajs_train", "num_trajs_test", "num_particles_max",
+                "periodic_boundary_conditions", "bounds", "default_connectivity_radius", "vel_mean", "vel_std",
+                "acc_mean", "acc_std"):
+        assert key in meta, key
+    assert meta["dt"] == 0.004 and meta["write_every"] == 2 and meta["frame_dt"] == pytest.approx(0.008)
+    assert meta["t_end"] == pytest.approx(3 * 0.008) and meta["sequence_length_train"] == 3
+    assert meta["num_trajs_train"] == 3 and meta["num_trajs_test"] == 1 and meta["dim"] == 2
+    assert meta["periodic_boundary_conditions"] == [False, False]
+    # statistics: finite differences of the stored train frames, fluid particles only
+    vel, acc = [], []
+    for i in range(3):
+        sh = shard(out, "train", i)
+        x = sh["position"][:, sh["kind"] == 0].astype(np.float64)
+        v = x[1:] - x[:-1]
+        vel.append(v.reshape(-1, 2))
+        acc.append((v[1:] - v[:-1]).reshape(-1, 2))
+    vel, acc = np.concatenate(vel), np.concatenate(acc)
+    np.testing.assert_allclose(meta["vel_mean"], vel.mean(0), rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(meta["vel_std"], vel.std(0), rtol=1e-6)
+    np.testing.assert_allclose(meta["acc_std"], acc.std(0), rtol=1e-6)
+    assert meta["num_particles_max"] == max(shard(out, s, i)["kind"].shape[0] for s, n in
+                                            (("train", 3), ("valid", 1), ("test", 1)) for i in range(n))
+
+
+def test_periodic_statistics_use_the_minimum_image(tmp_path):
+    cfg, out, _ = make(tmp_path, family="periodic_box_2d", spacing=0.1, dt=0.01, frames=6, write_every=5,
+                       format="gns", train=1, valid=0, test=0)
+    meta = json.load(open(os.path.join(out, "metadata.json")))
+    assert meta["periodic_boundary_conditions"] == [True, True]
+    # a displacement across the period would be ~1 m; per frame the fluid moves < 0.05 m
+    assert max(meta["vel_std"]) < 0.05
+    with np.load(os.path.join(out, "train.npz"), allow_pickle=True) as z:
+        pos, kind = z["simulation_trajectory_0"]
+    assert pos.shape[0] == 6 and (kind == 5).all()
+
+
+def test_statistics_of_known_motion():
+    """Uniform motion along x (one period wrap included), none along y: vel std along y is 0 and
+    is stored as 1; acceleration is 0 everywhere; the wrap does not show as a jump."""
+    from torchsph.datagen import statistics
+
+    t = np.arange(5, dtype=np.float64)[:, None, None]
+    x0 = np.array([[0.1, 0.5], [0.7, 0.2], [0.95, 0.9]])[None]
+    pos = x0 + t * np.array([0.1, 0.0])
+    pos[..., 0] %= 1.0
+    sh = dict(position=pos.astype(np.float32), kind=np.array([0, 0, 1]), lower=np.array([0.0, 0.0]),
+              upper=np.array([1.0, 1.0]), periodic=np.array([True, False]))
+    st = statistics([sh])
+    np.testing.assert_allclose(st["vel_mean"], [0.1, 0.0], atol=1e-6)
+    assert st["vel_std"][1] == 1.0 and st["acc_std"] == [1.0, 1.0]
+    assert st["vel_std"][0] == 1.0  # every fluid particle moves exactly 0.1 per frame: std 0 -> 1
+
+
+def test_deterministic_and_independent_of_batch(tmp_path):
+    _, a, _ = make(tmp_path, "a", batch=2)
+    _, b, _ = make(tmp_path, "b", batch=2)
+    _, c, _ = make(tmp_path, "c", batch=3)
+    for split, n in (("train", 3), ("valid", 1), ("test", 1)):
+        for i in range(n):
+            sa, sb, sc = shard(a, split, i), shard(b, split, i), shard(c, split, i)
+            np.testing.assert_array_equal(sa["position"], sb["position"])
+            np.testing.assert_allclose(sa["position"], sc["position"], rtol=0, atol=1e-5)
+            assert str(sa["params"]) == str(sb["params"])
+    ma = json.load(open(os.path.join(a, "metadata.json")))
+    assert ma["config_hash"] == json.load(open(os.path.join(c, "metadata.json")))["config_hash"]
+    assert ma["versions"]["torchsph"] and ma["seed"] == 0
+
+
+def test_quarantine_replaces_blown_up_members(tmp_path):
+    """A family whose members sometimes get a gravity of 1e5: those blow up, are quarantined
+    with their reason, and fresh seeds fill the dataset to the size asked for."""
+    register_family(Family("test_unstable", "dam_break_2d",
+                           lambda r: dict(g=2e4 if r.uniform() < 0.5 else 9.81),
+                           fixed=dict(tank_length=2.0, tank_height=1.6, closed=True, width=0.4, height=0.5)))
+    try:
+        cfg, out, summary = make(tmp_path, family="test_unstable", train=4, valid=0, test=0, batch=4, frames=3,
+                                 write_every=3)
+    finally:
+        FAMILIES.pop("test_unstable")
+    assert summary["kept"]["train"] == 4
+    q = summary["quarantined"]
+    assert q and all(e["params"]["g"] == 2e4 for e in q)
+    assert all(("speed" in e["reason"]) or ("left the domain" in e["reason"]) or ("density" in e["reason"])
+               or ("NaN" in e["reason"]) for e in q)
+    manifest = json.load(open(os.path.join(out, "manifest_rank0.json")))
+    assert all(v["params"]["g"] == 9.81 for v in manifest["completed"].values())
+
+
+def cli(*args, **kw):
+    return subprocess.Popen([sys.executable, "-m", "torchsph", "generate", *args], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+GEN_ARGS = ["dam_break_2d", "--train", "6", "--valid", "0", "--test", "0", "--frames", "6", "--write-every", "3",
+            "--dt", "0.004", "--spacing", "0.08", "--batch", "1", "--quiet"]
+
+
+def test_resume_after_a_killed_run(tmp_path):
+    full = tmp_path / "full"
+    assert cli(*GEN_ARGS, "--out", str(full)).wait(timeout=600) == 0
+    part = tmp_path / "part"
+    proc = cli(*GEN_ARGS, "--out", str(part))
+    deadline = time.time() + 300
+    while time.time() < deadline and not (part / "shards" / "train" / "00001.npz").exists():
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done_before = sorted(os.listdir(part / "shards" / "train"))
+    assert "00001.npz" in done_before and "00005.npz" not in done_before  # killed mid-way
+    assert cli(*GEN_ARGS, "--out", str(part)).wait(timeout=600) == 0
+    left = sorted(os.listdir(part / "shards" / "train"))
+    assert left == [f"{i:05d}.npz" for i in range(6)] or all(f.endswith(".npz") for f in left)
+    assert [f for f in left if not f.endswith(".tmp.npz")] == [f"{i:05d}.npz" for i in range(6)]
+    for i in range(6):
+        np.testing.assert_array_equal(shard(str(full), "train", i)["position"], shard(str(part), "train", i)["position"])
+    with h5py.File(full / "train.h5", "r") as f, h5py.File(part / "train.h5", "r") as g:
+        for key in f:
+            np.testing.assert_array_equal(f[key]["position"][:], g[key]["position"][:])
+
+
+def test_torchrun_two_processes_equal_one(tmp_path):
+    args = ["dam_break_2d", "--train", "3", "--valid", "1", "--test", "0", "--frames", "4", "--write-every", "2",
+            "--dt", "0.004", "--spacing", "0.1", "--batch", "1", "--quiet"]
+    one = tmp_path / "one"
+    assert cli(*args, "--out", str(one)).wait(timeout=600) == 0
+    two = tmp_path / "two"
+    env = dict(os.environ, TORCHSPH_DIST_BACKEND="gloo", OMP_NUM_THREADS="1")
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+                           "-m", "torchsph", "generate", *args, "--out", str(two)], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (two / "manifest_rank0.json").exists() and (two / "manifest_rank1.json").exists()
+    m0 = json.load(open(two / "manifest_rank0.json"))["completed"]
+    m1 = json.load(open(two / "manifest_rank1.json"))["completed"]
+    assert m0 and m1 and not set(m0) & set(m1)  # the work was split
+    for split, n in (("train", 3), ("valid", 1)):
+        for i in range(n):
+            np.testing.assert_allclose(shard(str(one), split, i)["position"], shard(str(two), split, i)["position"],
+                                       rtol=0, atol=1e-5)
+    a = json.load(open(one / "metadata.json"))
+    b = json.load(open(two / "metadata.json"))
+    np.testing.assert_allclose(a["vel_std"], b["vel_std"], rtol=1e-4)
+
+
+def test_bad_config():
+    with pytest.raises(ValueError, match="unknown family 'dambreak'"):
+        GenerateConfig(family="dambreak")
+    with pytest.raises(ValueError, match="unknown format 'hdf'"):
+        GenerateConfig(family="dam_break_2d", format="hdf")
+    with pytest.raises(ValueError, match="frames >= 2"):
+        GenerateConfig(family="dam_break_2d", frames=1)
+
+
+def test_other_configuration_in_the_same_folder_is_refused(tmp_path):
+    make(tmp_path)
+    with pytest.raises(ValueError, match="another configuration"):
+        make(tmp_path, seed=1)
+
+
+@pytest.mark.parametrize("name", sorted(FAMILIES))
+def test_every_family_samples_a_scene(name):
+    import numpy as np
+
+    from torchsph import make_scene
+
+    fam = FAMILIES[name]
+    params = fam.params(np.random.default_rng(0), None)
+    scene = make_scene(fam.scene, **params)
+    assert scene.num_fluid > 0
