@@ -117,3 +117,9 @@ def test_repro_waterfall_tiny(tmp_path):
     assert (tmp_path / "waterfall_sequence.png").exists()
     data = json.loads((tmp_path / "waterfall.json").read_text())
     assert data["status"] == "finished" and data["num_fluid"] > 0
+
+
+def test_bench_generate_tiny():
+    out = run_script("bench_generate.py", "--n", "2", "--batches", "1,2", "--frames", "2", "--write-every", "1",
+                     "--spacing", "0.1")
+    assert "| batch B |" in out.stdout and "speed-up" in out.stdout
