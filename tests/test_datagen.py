@@ -225,3 +225,14 @@ def test_every_family_samples_a_scene(name):
     params = fam.params(np.random.default_rng(0), None)
     scene = make_scene(fam.scene, **params)
     assert scene.num_fluid > 0
+
+
+def test_relaxation_moves_particles_but_keeps_the_initial_velocity(tmp_path):
+    _, plain, _ = make(tmp_path, "plain", family="periodic_box_2d", train=1, valid=0, test=0, spacing=0.1, dt=0.01)
+    _, relaxed, _ = make(tmp_path, "relaxed", family="periodic_box_2d", train=1, valid=0, test=0, spacing=0.1,
+                         dt=0.01, relax_steps=3)
+    a, b = shard(plain, "train", 0), shard(relaxed, "train", 0)
+    assert not np.array_equal(a["position"][0], b["position"][0])
+    np.testing.assert_array_equal(a["velocity"][0], b["velocity"][0])
+    with pytest.raises(ValueError, match="nothing to generate"):
+        GenerateConfig(family="dam_break_2d", train=0, valid=0, test=0)

@@ -134,6 +134,8 @@ class GenerateConfig:
         for name in ("train", "valid", "test"):
             if getattr(self, name) < 0:
                 raise ValueError(f"--{name} must be >= 0, got {getattr(self, name)}")
+        if self.train + self.valid + self.test == 0:
+            raise ValueError("nothing to generate: give --train, --valid or --test > 0")
         if self.frames < 2 or self.write_every < 1 or self.batch < 1:
             raise ValueError("need frames >= 2, write_every >= 1 and batch >= 1")
         check_positive("dt", self.dt)
@@ -273,7 +275,7 @@ def _simulate_batch(cfg: GenerateConfig, units, on_frame=None):
                 alive = [u for k, u in enumerate(alive) if k not in bad]
         snapshot()
         if on_frame:
-            on_frame()
+            on_frame(f + 1)
     for u in alive:
         fr = frames[u]
         results[u] = (dict(position=np.stack([x[0] for x in fr]), velocity=np.stack([x[1] for x in fr]),
@@ -329,7 +331,8 @@ def generate(cfg: GenerateConfig, out: str, *, progress: bool = True) -> dict:
                 raise RuntimeError(f"trajectory {split}/{index} blew up {attempt} times; see {manifest.path}")
             params = family.params(_seed(cfg, split, index, attempt), cfg.spacing)
             batch.append((split, index, attempt, params, make_scene(family.scene, **params)))
-        results = _simulate_batch(cfg, batch)
+        results = _simulate_batch(
+            cfg, batch, on_frame=lambda f: report(f"(batch of {len(batch)}: frame {f}/{cfg.frames})"))
         for pos, (split, index, attempt, params, scene) in enumerate(batch):
             arrays, reason = results[pos]
             if arrays is None:
@@ -347,9 +350,16 @@ def generate(cfg: GenerateConfig, out: str, *, progress: bool = True) -> dict:
         sys.stderr.write("\n")
     if world > 1:
         torch.distributed.barrier()
+    # statistics: each rank's moments of its own train shards, summed over the ranks
+    dim = _load_shard(shard_path(out, *units[0]))["position"].shape[-1]
+    local = moments([_load_shard(shard_path(out, sp, i)) for sp, i in mine if sp == "train"], dim)
+    if world > 1:
+        buf = torch.from_numpy(local)
+        torch.distributed.all_reduce(buf)
+        local = buf.numpy()
     summary = None
     if rank == 0:
-        summary = assemble(cfg, out, world)
+        summary = assemble(cfg, out, world, train_moments=local)
         summary["wall_s"] = time.perf_counter() - t0
         _atomic_json(os.path.join(out, "summary.json"), summary)
     if world > 1:
@@ -375,30 +385,46 @@ def _displacements(pos, lower, upper, periodic):
     return d
 
 
-def statistics(shards: List[dict]) -> dict:
-    """Mean and std per axis of the velocity and acceleration of fluid particles, from finite
-    differences of the stored frames (per frame interval, as LagrangeBench and GNS use them).
-    A std below 1e-6 of the domain size (the float32 round-off of the stored positions) is set
-    to 1, so that normalising by it cannot blow up."""
-    vel, acc = [], []
+def moments(shards: List[dict], dim: int) -> np.ndarray:
+    """Sufficient statistics ``[2, 3, d]`` (vel, acc) x (count, sum, sum of squares) of the
+    fluid particles' frame-to-frame velocity and acceleration (minimum image on periodic axes),
+    so that ranks can add theirs up."""
+    d = dim
+    m = np.zeros((2, 3, d))
     for sh in shards:
         fluid = sh["kind"] == 0
-        v = _displacements(sh["position"], sh["lower"], sh["upper"], sh["periodic"])[:, fluid]
-        vel.append(v.reshape(-1, v.shape[-1]))
-        if v.shape[0] > 1:
-            acc.append(np.diff(v, axis=0).reshape(-1, v.shape[-1]))
-    tiny = 1e-6 * float(max(np.max(sh["upper"] - sh["lower"]) for sh in shards))
+        v = _displacements(sh["position"].astype(np.float64), sh["lower"], sh["upper"], sh["periodic"])[:, fluid]
+        for q, x in enumerate((v, np.diff(v, axis=0))):
+            x = x.reshape(-1, d)
+            m[q] += [np.full(d, x.shape[0]), x.sum(0), (x * x).sum(0)]
+    return m
+
+
+def statistics_from_moments(m: np.ndarray, size: float) -> dict:
+    """Mean and std per axis (per frame interval, as LagrangeBench and GNS use them). A std
+    below 1e-6 of the domain size (the float32 round-off of the stored positions) is set to 1,
+    so that normalising by it cannot blow up."""
     out = {}
-    for name, parts in (("vel", vel), ("acc", acc)):
-        x = np.concatenate(parts).astype(np.float64) if parts else np.zeros((1, shards[0]["position"].shape[-1]))
-        std = x.std(0)
-        out[f"{name}_mean"] = x.mean(0).tolist()
-        out[f"{name}_std"] = np.where(std < tiny, 1.0, std).tolist()
+    for q, name in enumerate(("vel", "acc")):
+        count = np.maximum(m[q, 0], 1)
+        mean = m[q, 1] / count
+        std = np.sqrt(np.maximum(m[q, 2] / count - mean * mean, 0.0))
+        out[f"{name}_mean"] = mean.tolist()
+        out[f"{name}_std"] = np.where(std < 1e-6 * size, 1.0, std).tolist()
     return out
 
 
-def assemble(cfg: GenerateConfig, out: str, world: int = 1) -> dict:
-    """Merge the ranks' manifests and write the requested format and its metadata."""
+def statistics(shards: List[dict]) -> dict:
+    """Velocity and acceleration statistics of the fluid particles of ``shards`` (one process)."""
+    size = float(max(np.max(sh["upper"] - sh["lower"]) for sh in shards))
+    return statistics_from_moments(moments(shards, shards[0]["position"].shape[-1]), size)
+
+
+def assemble(cfg: GenerateConfig, out: str, world: int = 1, train_moments: Optional[np.ndarray] = None) -> dict:
+    """Merge the ranks' manifests and write the requested format and its metadata.
+
+    ``train_moments``: the statistics' moments summed over the ranks (each rank's own train
+    shards); computed here from all train shards when not given."""
     merged = {"completed": {}, "quarantined": []}
     for r in range(world):
         path = os.path.join(out, f"manifest_rank{r}.json")
@@ -410,8 +436,10 @@ def assemble(cfg: GenerateConfig, out: str, world: int = 1) -> dict:
     first = next(s for split in SPLITS for s in shards[split])
     dim = first["position"].shape[-1]
     spacing = float(first["spacing"])
-    train = shards["train"] or shards["valid"] or shards["test"]
-    stats = statistics(train)
+    size = float(np.max(first["upper"] - first["lower"]))
+    if train_moments is None or train_moments[0, 0].max() == 0:
+        train_moments = moments(shards["train"] or shards["valid"] or shards["test"], dim)
+    stats = statistics_from_moments(train_moments, size)
     frame_dt = cfg.dt * cfg.write_every
     metadata = {
         "case": cfg.family.upper(),
