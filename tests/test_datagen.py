@@ -119,6 +119,12 @@ def test_deterministic_and_independent_of_batch(tmp_path):
             np.testing.assert_array_equal(sa["position"], sb["position"])
             np.testing.assert_allclose(sa["position"], sc["position"], rtol=0, atol=1e-5)
             assert str(sa["params"]) == str(sb["params"])
+    # identical files, not only identical arrays
+    import hashlib
+
+    for name in ("train.h5", "valid.h5", "metadata.json", "shards/train/00000.npz", "shards/test/00000.npz"):
+        digest = [hashlib.sha256(open(os.path.join(d, name), "rb").read()).hexdigest() for d in (a, b)]
+        assert digest[0] == digest[1], name
     ma = json.load(open(os.path.join(a, "metadata.json")))
     assert ma["config_hash"] == json.load(open(os.path.join(c, "metadata.json")))["config_hash"]
     assert ma["versions"]["torchsph"] and ma["seed"] == 0

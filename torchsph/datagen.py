@@ -163,8 +163,17 @@ def versions() -> dict:
 
 
 def _atomic_npz(path: str, **arrays) -> None:
+    """A compressed ``.npz`` (readable by ``np.load``) written to a temporary file and renamed.
+    Zip entries get a fixed timestamp, so the same arrays give the same bytes."""
+    import zipfile
+
     tmp = path + ".tmp.npz"
-    np.savez_compressed(tmp, **arrays)
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name, value in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            with zf.open(info, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=True)
     os.replace(tmp, path)
 
 
@@ -477,8 +486,10 @@ def assemble(cfg: GenerateConfig, out: str, world: int = 1, train_moments: Optio
             with h5py.File(tmp, "w") as f:
                 for i, sh in enumerate(shards[split]):
                     g = f.create_group(f"{i:05d}")
-                    g.create_dataset("particle_type", data=np.where(sh["kind"] == 0, fluid_t, wall_t).astype(np.int32))
-                    g.create_dataset("position", data=sh["position"].astype(np.float32), compression="gzip")
+                    g.create_dataset("particle_type", data=np.where(sh["kind"] == 0, fluid_t, wall_t).astype(np.int32),
+                                     track_times=False)
+                    g.create_dataset("position", data=sh["position"].astype(np.float32), compression="gzip",
+                                     track_times=False)
             os.replace(tmp, os.path.join(out, f"{split}.h5"))
     elif cfg.format == "gns":
         for split in SPLITS:
