@@ -297,18 +297,29 @@ def _simulate_batch(cfg: GenerateConfig, units, on_frame=None):
 
 
 def _dist():
-    """(rank, world) from torchrun's environment, initialising torch.distributed if needed."""
+    """(rank, world, owned) from torchrun's environment; initialises torch.distributed if
+    needed (``owned``: we did, and must destroy the group at the end)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
+    owned = False
     if world > 1 and torch.distributed.is_available() and not torch.distributed.is_initialized():
         backend = "nccl" if torch.cuda.is_available() and os.environ.get("TORCHSPH_DIST_BACKEND") != "gloo" else "gloo"
         torch.distributed.init_process_group(backend)
-    return rank, world
+        owned = True
+    return rank, world, owned
 
 
 def generate(cfg: GenerateConfig, out: str, *, progress: bool = True) -> dict:
     """Generate the dataset of ``cfg`` into ``out`` (resumable; torchrun-aware); returns the summary."""
-    rank, world = _dist()
+    rank, world, owned = _dist()
+    try:
+        return _generate(cfg, out, rank, world, progress)
+    finally:
+        if owned:
+            torch.distributed.destroy_process_group()
+
+
+def _generate(cfg: GenerateConfig, out: str, rank: int, world: int, progress: bool) -> dict:
     os.makedirs(out, exist_ok=True)
     for split in SPLITS:
         os.makedirs(os.path.join(out, "shards", split), exist_ok=True)

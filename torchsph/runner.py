@@ -9,8 +9,6 @@ is lost.
 from __future__ import annotations
 
 import json
-import logging
-import math
 import os
 import platform
 import sys
@@ -22,8 +20,6 @@ import torch
 
 from . import __version__
 from .simulation import Simulation
-
-log = logging.getLogger("torchsph")
 
 
 class Progress:

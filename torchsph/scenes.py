@@ -17,11 +17,10 @@ closed or periodic domains).
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
-from dataclasses import dataclass, field
-from typing import Callable, Dict, List, Optional, Tuple
+from dataclasses import dataclass
+from typing import Callable, Dict, Optional, Tuple
 
 import torch
 
@@ -416,16 +415,10 @@ def _drop(dim, width, pool_depth, block, block_x, drop_height, spacing, wall_gap
                   on_exit="remove" if remove_outside else "error")
     n = max(1, _count(block, spacing))
     lo = [block_x - block / 2, pool_depth + drop_height] + ([block_x - block / 2] if dim == 3 else [])
-    blob = block_(lo, n, dim, spacing)
-    # keep the two axes that are not vertical in the order x, y(, z)
+    blob = block([x + 0.5 * spacing for x in lo], [n] * dim, spacing)  # cell-centred in its cube
     scene.fluid_pos = torch.cat([scene.fluid_pos, blob])
     scene.fluid_vel = torch.zeros_like(scene.fluid_pos)
     return scene
-
-
-def block_(lower, n, dim, spacing):
-    return block([lower[0] + 0.5 * spacing, lower[1] + 0.5 * spacing] + ([lower[2] + 0.5 * spacing] if dim == 3 else []),
-                 [n] * dim, spacing)
 
 
 @register_scene(

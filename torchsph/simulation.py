@@ -12,14 +12,13 @@ from typing import Callable, Dict, List, Optional, Sequence, Union
 import torch
 
 from ._checks import check_choice, check_positive
-from .domain import Domain
-from .jacobi import JacobiSettings, SolveInfo, relaxed_jacobi
+from .jacobi import JacobiSettings, relaxed_jacobi
 from .iisph import IISPHOperator
 from .kernels import get_kernel
 from .neighbors import find_neighbors
 from .ops import density, kernel_gradients, scatter_sum, scene_mean, velocity_gradient
 from .scenes import Scene, make_scene
-from .source_terms import SOURCE_TERMS, get_source_term
+from .source_terms import get_source_term
 from .state import ParticleState
 
 PHASES = ("neighbors", "forces", "pressure", "integrate")

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import atexit
 import json
-import math
 import os
 from typing import Optional
 
