@@ -27,6 +27,7 @@ import torch
 from ._checks import check_choice, check_positive
 from .domain import Domain
 from .forces import Gravity
+from . import geometry
 from .geometry import block, box_walls, lattice, lattice_kernel_sum, rest_wall_gap
 from .kernels import get_kernel
 from .state import BOUNDARY, FLUID, ParticleState
@@ -415,7 +416,7 @@ def _drop(dim, width, pool_depth, block, block_x, drop_height, spacing, wall_gap
                   on_exit="remove" if remove_outside else "error")
     n = max(1, _count(block, spacing))
     lo = [block_x - block / 2, pool_depth + drop_height] + ([block_x - block / 2] if dim == 3 else [])
-    blob = block([x + 0.5 * spacing for x in lo], [n] * dim, spacing)  # cell-centred in its cube
+    blob = geometry.block([x + 0.5 * spacing for x in lo], [n] * dim, spacing)  # cell-centred in its cube
     scene.fluid_pos = torch.cat([scene.fluid_pos, blob])
     scene.fluid_vel = torch.zeros_like(scene.fluid_pos)
     return scene
