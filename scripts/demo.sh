@@ -6,4 +6,4 @@ cd "$(dirname "$0")/.."
 source scripts/_venv.sh
 OUT=${1:-runs/dam_break_2d}
 "$VENV/bin/torchsph" run dam_break_2d --source VD+PS --t-end 0.4 --frame-dt 0.05 --out "$OUT"
-echo "output: $(cd "$OUT" && pwd) (stats.jsonl, summary.json, trajectory.npz)"
+echo "output: $(cd "$OUT" && pwd) (stats.jsonl, summary.json, trajectory.npz, tensorboard/)"

@@ -46,13 +46,18 @@ def main(argv=None):
     ap.add_argument("--dt", type=float, default=None, help="time step (default 0.25 spacing / v0)")
     ap.add_argument("--profile-t", type=float, default=10.0, help="time of the sensor-line profile (s)")
     ap.add_argument("--record-dt", type=float, default=0.1)
+    ap.add_argument("--clamp", action="store_true",
+                    help="clamp pressures at 0 (not the paper's setup: a probe of the tensile instability)")
+    ap.add_argument("--name", default="shear_wave", help="file name stem of the outputs")
     args = ap.parse_args(argv)
     h = _repro.spacing_of(args)
     L, v0 = 1.0, 1.0
     dt = args.dt or 0.25 * h / v0
-    results = {"spacing": h, "dt": dt, "t_end": args.t_end, "L": L, "v0": v0, "runs": {}}
+    results = {"spacing": h, "dt": dt, "t_end": args.t_end, "L": L, "v0": v0, "clamp": args.clamp, "runs": {}}
     for source in args.sources.split(","):
-        sim = Simulation(make_scene("shear_wave", spacing=h, L=L, v0=v0), source=source, dt=dt)
+        scene = make_scene("shear_wave", spacing=h, L=L, v0=v0)
+        scene.clamp_pressure = args.clamp
+        sim = Simulation(scene, source=source, dt=dt)
         series = {"t": [0.0], "amplitude": [amplitude(sim.state, L)], "density_max": [1.0], "iterations": []}
         profile = {}
         prof_t = min(args.profile_t, args.t_end)
@@ -73,7 +78,7 @@ def main(argv=None):
             profile["y"], profile["vx"] = sensor_profile(sim, L)
         results["runs"][source] = dict(series=series, profile=profile, status=status, wall_s=wall,
                                        num_particles=sim.state.num_particles, steps=sim.step_count)
-    path = _repro.save_json(results, args.out, "shear_wave.json")
+    path = _repro.save_json(results, args.out, f"{args.name}.json")
 
     plt = _repro.pyplot()
     fig, ax = plt.subplots(figsize=(5, 4))
@@ -85,16 +90,16 @@ def main(argv=None):
     ax.set_ylabel("y (m)")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(f"{args.out}/shear_wave_profile.png", dpi=110)
-    for key, label, name in [("amplitude", "sine amplitude (m/s)", "shear_wave_amplitude.png"),
-                             ("density_max", "max density / rho0", "shear_wave_density_max.png")]:
+    fig.savefig(f"{args.out}/{args.name}_profile.png", dpi=110)
+    for key, label, name in [("amplitude", "sine amplitude (m/s)", f"{args.name}_amplitude.png"),
+                             ("density_max", "max density / rho0", f"{args.name}_density_max.png")]:
         fig, ax = plt.subplots(figsize=(6, 3.5))
         for source, run in results["runs"].items():
             ax.plot(run["series"]["t"], run["series"][key], color=_repro.COLOURS.get(source), label=source)
         ax.set_xlabel("t (s)")
         ax.set_ylabel(label)
         ax.legend(fontsize=8)
-        ax.set_title(f"shear wave, spacing {h:g} m, dt {dt:g} s", fontsize=9)
+        ax.set_title(f"shear wave, spacing {h:g} m, dt {dt:g} s{', p >= 0' if args.clamp else ''}", fontsize=9)
         fig.tight_layout()
         fig.savefig(f"{args.out}/{name}", dpi=110)
     plt.close("all")
