@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from . import __version__
+from ._io import atomic_json, atomic_npz, versions
 from ._checks import check_choice, check_positive
 from .scenes import make_scene
 from .simulation import Simulation
@@ -155,33 +156,8 @@ def _seed(cfg: GenerateConfig, split: str, index: int, attempt: int) -> np.rando
     return np.random.default_rng(np.random.SeedSequence([cfg.seed, SPLITS.index(split), index, attempt]))
 
 
-def versions() -> dict:
-    return {"torchsph": __version__, "torch": torch.__version__, "numpy": np.__version__}
-
-
-# ------------------------------------------------------------------------------ files
-
-
-def _atomic_npz(path: str, **arrays) -> None:
-    """A compressed ``.npz`` (readable by ``np.load``) written to a temporary file and renamed.
-    Zip entries get a fixed timestamp, so the same arrays give the same bytes."""
-    import zipfile
-
-    tmp = path + ".tmp.npz"
-    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        for name, value in arrays.items():
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_DEFLATED
-            with zf.open(info, "w", force_zip64=True) as f:
-                np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=True)
-    os.replace(tmp, path)
-
-
 def _atomic_json(path: str, data) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=1, sort_keys=True)
-    os.replace(tmp, path)
+    atomic_json(path, data, sort_keys=True)
 
 
 def shard_path(out: str, split: str, index: int) -> str:
@@ -358,7 +334,7 @@ def _generate(cfg: GenerateConfig, out: str, rank: int, world: int, progress: bo
             if arrays is None:
                 manifest.quarantine(split, index, attempt, params, reason)
                 continue
-            _atomic_npz(shard_path(out, split, index), **arrays, params=json.dumps(params),
+            atomic_npz(shard_path(out, split, index), **arrays, params=json.dumps(params),
                         spacing=np.array(scene.spacing), lower=np.array(scene.domain.lower),
                         upper=np.array(scene.domain.upper), periodic=np.array(scene.domain.periodic),
                         dt=np.array(cfg.dt), write_every=np.array(cfg.write_every))
@@ -510,7 +486,7 @@ def assemble(cfg: GenerateConfig, out: str, world: int = 1, train_moments: Optio
                 item[0] = sh["position"].astype(np.float32)
                 item[1] = np.where(sh["kind"] == 0, fluid_t, wall_t).astype(np.int64)
                 trajs[f"simulation_trajectory_{i}"] = item
-            _atomic_npz(os.path.join(out, f"{split}.npz"), **trajs)
+            atomic_npz(os.path.join(out, f"{split}.npz"), **trajs)
     _atomic_json(os.path.join(out, "metadata.json"), metadata)
     return dict(family=cfg.family, out=out, format=cfg.format, kept={s: len(shards[s]) for s in SPLITS},
                 quarantined=merged["quarantined"], config_hash=cfg.hash())

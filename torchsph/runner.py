@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import sys
 import time
 from typing import Optional
@@ -18,7 +17,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from . import __version__
+from ._io import atomic_json, atomic_npz, versions
 from .simulation import Simulation
 
 
@@ -55,10 +54,6 @@ class Progress:
                 self.last_decile = decile
 
 
-def versions() -> dict:
-    return {"torchsph": __version__, "torch": torch.__version__, "numpy": np.__version__, "python": platform.python_version()}
-
-
 class _Frames:
     """Fluid frames collected in memory and written to ``trajectory.npz``."""
 
@@ -85,9 +80,8 @@ class _Frames:
             self.pos, self.vel, self.rho, self.p = map(pad, (self.pos, self.vel, self.rho, self.p))
         scene = self.sim.scenes[0]
         st = self.sim.state
-        tmp = path + ".tmp.npz"
-        np.savez_compressed(
-            tmp,
+        atomic_npz(
+            path,
             t=np.array(self.t),
             pos=np.stack(self.pos),
             vel=np.stack(self.vel),
@@ -97,7 +91,6 @@ class _Frames:
             box=np.array([scene.domain.lower, scene.domain.upper]),
             spacing=np.array(scene.spacing),
         )
-        os.replace(tmp, path)
 
 
 def run_to_directory(
@@ -196,9 +189,7 @@ def run_to_directory(
                 versions=versions(),
                 **(extra_summary or {}),
             )
-            with open(os.path.join(out, "summary.json.tmp"), "w") as f:
-                json.dump(summary, f, indent=1)
-            os.replace(os.path.join(out, "summary.json.tmp"), os.path.join(out, "summary.json"))
+            atomic_json(os.path.join(out, "summary.json"), summary)
             if frames:
                 frames.write(os.path.join(out, "trajectory.npz"))
             if logger is not None:

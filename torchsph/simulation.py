@@ -115,7 +115,11 @@ class StepProblem:
     def solve(self, name: str, rhs: torch.Tensor):
         """Relaxed Jacobi for ``A p = rhs``, warm-started from this solve's previous pressure."""
         sim = self.sim
-        t0 = time.perf_counter()
+        with sim._timed(self.ms, f"solve_{name}"):
+            return self._solve(name, rhs)
+
+    def _solve(self, name: str, rhs: torch.Tensor):
+        sim = self.sim
         if sim.mean_free is not None:
             # a fully periodic fluid (no walls, no free surface): A has the constant vector in
             # the null space of its transpose (sum_i (A p)_i = 0 for equal masses), so only the
@@ -139,17 +143,13 @@ class StepProblem:
             record_history=sim.config.record_history or sim.record_history,
         )
         sim.warm[name] = p
-        if p.is_cuda:
-            torch.cuda.synchronize()
-        self.ms[f"solve_{name}"] = 1e3 * (time.perf_counter() - t0)
         return p, info
 
     def velocity_gradient(self, v: torch.Tensor) -> torch.Tensor:
         """Eq. 19 over the fluid neighbours of ``x(t)``: ``[N, d, d]``."""
         ff = self.fluid[self.nbrs.j]
-        idx = ff.nonzero().squeeze(1)
-        sub = dataclasses.replace(self.nbrs, i=self.nbrs.i[idx], j=self.nbrs.j[idx])
-        g = velocity_gradient(sub, self.sim.state.mass, self.rho.clamp(min=1e-12), v, self.gradW[idx])
+        sub = self.nbrs.select(ff)
+        g = velocity_gradient(sub, self.sim.state.mass, self.rho.clamp(min=1e-12), v, self.gradW[ff])
         return g * self.fluid_col.unsqueeze(2)
 
 
