@@ -1,14 +1,24 @@
+import os
+import shlex
+import shutil
+
 import pytest
 import torch
 from conftest import jittered_lattice, pair_set
 
 from torchsph import BACKENDS, Domain, find_neighbors, torch_cluster_available
-from torchsph.neighbors import _cell_list
+from torchsph import _native
+from torchsph.neighbors import _cell_list, _cell_list_compiled, compiled_available
 
 FAST = [b for b in BACKENDS if b != "brute_force"]
+CELL = ["cell_list", "cell_list_compiled"]
 
 
 def backend_ok(backend, domain=None):
+    if backend == "cell_list_compiled" and not compiled_available():
+        if shutil.which(shlex.split(os.environ.get("CC", "cc"))[0]) is None or os.environ.get("TORCHSPH_NO_COMPILE"):
+            pytest.skip(f"no C compiler for the compiled cell list: {_native.error()}")
+        pytest.fail(f"a C compiler is here but the compiled cell list did not build: {_native.error()}")
     if backend == "torch_cluster":
         if not torch_cluster_available():
             pytest.skip("torch-cluster is not installed")
@@ -75,12 +85,14 @@ def test_jittered_lattice(backend, dim, dtype):
         ("all", 0.2),  # period of exactly 2 radii
     ],
 )
-def test_periodic(dim, periodic, size, dtype):
+@pytest.mark.parametrize("backend", CELL)
+def test_periodic(dim, periodic, size, dtype, backend):
+    backend_ok(backend)
     flags = {"all": [True] * dim, "first": [True] + [False] * (dim - 1), "last": [False] * (dim - 1) + [True]}
     dom = Domain(lower=[-0.3] * dim, upper=[-0.3 + size] * dim, periodic=flags[periodic])
     g = torch.Generator().manual_seed(7)
     pos = (torch.rand(800, dim, generator=g) * size - 0.3).to(dtype)
-    got = check_against_brute_force(pos, 0.1, "cell_list", domain=dom)
+    got = check_against_brute_force(pos, 0.1, backend, domain=dom)
     # pairs across the period exist
     raw = (pos[got.i] - pos[got.j]).norm(dim=1)
     assert bool((raw > 0.1 + 1e-6).any())
@@ -117,12 +129,14 @@ def test_batches_have_no_cross_pairs(backend, dim):
         start += size
 
 
-def test_periodic_batch():
+@pytest.mark.parametrize("backend", CELL)
+def test_periodic_batch(backend):
+    backend_ok(backend)
     dom = Domain([0, 0, 0], [1, 1, 1], periodic=[True, False, True])
     g = torch.Generator().manual_seed(11)
     pos = torch.rand(900, 3, generator=g, dtype=torch.float64)
     batch = (torch.arange(900) >= 400).long()
-    check_against_brute_force(pos, 0.12, "cell_list", batch=batch, domain=dom)
+    check_against_brute_force(pos, 0.12, backend, batch=batch, domain=dom)
 
 
 @pytest.mark.parametrize("backend", list(BACKENDS))
@@ -150,18 +164,84 @@ def test_chunked_search_equals_unchunked():
 
 
 @pytest.mark.parametrize("sub", [1, 2, 3])
-def test_cell_subdivision(sub):
+@pytest.mark.parametrize("backend", CELL)
+def test_cell_subdivision(sub, backend):
+    backend_ok(backend)
+    search = {"cell_list": _cell_list, "cell_list_compiled": _cell_list_compiled}[backend]
     pos = jittered_lattice(12, 3, spacing=0.01, jitter=0.5)
     ref = find_neighbors(pos, 0.02, backend="brute_force")
-    assert pair_set(_cell_list(pos, 0.02, None, None, sub=sub)) == pair_set(ref)
+    got = search(pos, 0.02, None, None, sub=sub)
+    assert pair_set(got) == pair_set(ref) and len(got) == len(ref)
 
 
-def test_sparse_grid_falls_back_to_search():
+@pytest.mark.parametrize("backend", CELL)
+def test_sparse_grid_falls_back_to_search(backend):
     """Two far-apart clusters: the dense cell table would be huge, the sorted search is used."""
+    backend_ok(backend)
     g = torch.Generator().manual_seed(2)
     a = torch.rand(200, 3, generator=g, dtype=torch.float64) * 0.1
     pos = torch.cat([a, a[:50] + 1000.0])
-    check_against_brute_force(pos, 0.03, "cell_list")
+    check_against_brute_force(pos, 0.03, backend)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("case", ["open", "periodic", "batch_receivers"])
+def test_compiled_equals_pure_torch_bit_for_bit(dtype, case):
+    """The compiled loop visits the same runs in the same order with the same arithmetic: the same
+    pairs in the same order and the same r_ij to the last bit; distances within an ulp (torch
+    sums the squares of r_ij in its own order)."""
+    backend_ok("cell_list_compiled")
+    g = torch.Generator().manual_seed(21)
+    pos = torch.rand(3000, 3, generator=g).to(dtype)
+    kw = {}
+    if case == "periodic":
+        kw["domain"] = Domain([0, 0, 0], [1, 1, 1], periodic=[True, False, True])
+    if case == "batch_receivers":
+        kw["batch"] = (torch.arange(3000) >= 1200).long()
+        kw["receivers"] = torch.rand(3000, generator=g) < 0.5
+    a = find_neighbors(pos, 0.09, backend="cell_list", **kw)
+    b = find_neighbors(pos, 0.09, backend="cell_list_compiled", **kw)
+    for name in ("i", "j", "r_ij"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    torch.testing.assert_close(a.distance, b.distance, rtol=2 * torch.finfo(dtype).eps, atol=0)
+
+
+def test_compiled_threads_do_not_change_the_result():
+    backend_ok("cell_list_compiled")
+    pos = jittered_lattice(14, 3, spacing=0.01, jitter=0.5)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = find_neighbors(pos, 0.02, backend="cell_list_compiled")
+        torch.set_num_threads(2)
+        two = find_neighbors(pos, 0.02, backend="cell_list_compiled")
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(one.i, two.i) and torch.equal(one.j, two.j) and torch.equal(one.r_ij, two.r_ij)
+
+
+def test_without_a_compiler_auto_falls_back_and_compiled_says_why(monkeypatch):
+    monkeypatch.setattr(_native, "_tried", False)
+    monkeypatch.setattr(_native, "_lib", None)
+    monkeypatch.setenv("TORCHSPH_NO_COMPILE", "1")
+    pos = jittered_lattice(6, 2, spacing=0.1, jitter=0.3)
+    assert not compiled_available()
+    auto = find_neighbors(pos, 0.2)
+    assert pair_set(auto) == pair_set(find_neighbors(pos, 0.2, backend="brute_force"))
+    with pytest.raises(ValueError, match="'cell_list_compiled' is not available.*TORCHSPH_NO_COMPILE.*backend='cell_list'"):
+        find_neighbors(pos, 0.2, backend="cell_list_compiled")
+    monkeypatch.setattr(_native, "_tried", False)  # later tests load the library again
+
+
+def test_compiler_failure_is_reported(monkeypatch, tmp_path):
+    monkeypatch.setattr(_native, "_tried", False)
+    monkeypatch.setattr(_native, "_lib", None)
+    monkeypatch.setenv("TORCHSPH_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("CC", "false")  # a "compiler" that always fails
+    assert _native.load() is None
+    assert "false failed" in _native.error()
+    assert not list(tmp_path.iterdir())  # no half-written library left behind
+    monkeypatch.setattr(_native, "_tried", False)
 
 
 # ------------------------------------------------------------------------------ bad input
@@ -240,13 +320,15 @@ def test_receiver_subset(backend):
     assert len(find_neighbors(pos, 0.15, receivers=torch.zeros(700, dtype=torch.bool), backend=backend)) == 0
 
 
-def test_receiver_subset_periodic():
+@pytest.mark.parametrize("backend", CELL)
+def test_receiver_subset_periodic(backend):
+    backend_ok(backend)
     dom = Domain([0, 0], [1, 1], periodic=[True, True])
     g = torch.Generator().manual_seed(14)
     pos = torch.rand(500, 2, generator=g, dtype=torch.float64)
     mask = torch.arange(500) % 3 == 0
     full = find_neighbors(pos, 0.1, domain=dom, backend="brute_force")
-    got = find_neighbors(pos, 0.1, domain=dom, receivers=mask)
+    got = find_neighbors(pos, 0.1, domain=dom, receivers=mask, backend=backend)
     assert pair_set(got) == {(i, j) for i, j in pair_set(full) if mask[i]}
 
 

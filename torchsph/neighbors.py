@@ -2,7 +2,10 @@
 
 One public function, :func:`find_neighbors`, with private backends:
 
-* ``"cell_list"``: pure torch, batched, periodic, memory-bounded; the default.
+* ``"cell_list"``: pure torch, batched, periodic, memory-bounded; the reference, and the
+  default off the CPU.
+* ``"cell_list_compiled"``: the same grid, with the loop over candidates in C (compiled on first
+  use, see :mod:`torchsph._native`); the default on the CPU, 4x faster there.
 * ``"torch_cluster"``: torch-cluster's ``radius_graph`` where installed (non-periodic only).
 * ``"brute_force"``: all pairs, O(N^2) in chunks; the test oracle.
 
@@ -13,13 +16,16 @@ sorted by the receiver ``i``. Nothing is ever truncated.
 
 from __future__ import annotations
 
+import ctypes
 import itertools
+import os
 from dataclasses import dataclass
 from typing import Dict, Optional
 
 import torch
 
 from ._checks import check_batch, check_choice, check_positions, check_positive
+from . import _native
 from .domain import Domain
 
 # Grid cells are made this much larger than the search radius so that a pair just inside the
@@ -273,6 +279,103 @@ def _cell_list(pos, radius, batch, domain, receivers=None, *, sub: int = 2, max_
     return _concat(parts, n, d, radius, pos)
 
 
+def compiled_available() -> bool:
+    """Whether the compiled cell-list loop (backend ``"cell_list_compiled"``) can be used here:
+    a C compiler built it, or a cached build exists. Compiles on the first call (~1 s)."""
+    return _native.load() is not None
+
+
+def _cell_list_compiled(pos, radius, batch, domain, receivers=None, *, sub: int = 2) -> Neighbors:
+    """The cell list with its candidate loop in C (``torchsph/csrc/cell_search.c``): the same
+    grid, the same exact test in the same precision, the same pairs as ``"cell_list"``; two
+    passes (count, then fill), each split over ``torch.get_num_threads()`` threads."""
+    if pos.device.type != "cpu":
+        raise ValueError(
+            f"backend 'cell_list_compiled' runs on the CPU, but pos is on {pos.device}; use "
+            "backend='cell_list' (or 'auto', which picks it on other devices)"
+        )
+    lib = _native.load()
+    if lib is None:
+        raise ValueError(
+            f"backend 'cell_list_compiled' is not available ({_native.error()}); it needs a C "
+            "compiler (`cc`, or set CC) on first use. Use backend='cell_list'"
+        )
+    if not 1 <= sub <= 31:
+        raise ValueError(f"sub must lie in 1..31, got {sub}")
+    n, d = pos.shape
+    nr = n if receivers is None else receivers.numel()
+    if nr == 0:
+        return _empty(n, d, radius, pos)
+    grid = _Grid(pos, radius, batch, domain, sub)
+    perm = grid.perm.contiguous()
+    xs = pos.detach().index_select(0, perm).contiguous()
+    coords = torch.stack(grid.coords, 1).index_select(0, perm).contiguous()
+    ncell = torch.tensor(grid.ncell, dtype=torch.long)
+    wrap = torch.tensor(grid.wrap, dtype=torch.long)
+    length = torch.zeros(d, dtype=pos.dtype)
+    if domain is not None:
+        for a in range(d):
+            if domain.periodic[a]:
+                length[a] = domain.size[a]
+    rank = None
+    if receivers is not None:
+        rank = torch.full((n,), -1, dtype=torch.long)
+        rank[receivers] = torch.arange(nr)
+    cells_per_scene = 1
+    for m in grid.ncell:
+        cells_per_scene *= m
+    keep = [perm, xs, coords, ncell, wrap, length, rank, grid.sorted_key]  # alive during the calls
+
+    def ptr(t):
+        return None if t is None else t.data_ptr()
+
+    g = _native.Grid(
+        d, sub, cells_per_scene, ptr(perm), ptr(grid.sorted_key.contiguous()), ptr(coords), ptr(ncell),
+        ptr(wrap), ptr(grid.cell_start) if grid.dense else None, ptr(grid.cell_end) if grid.dense else None,
+        ptr(rank), n,
+    )
+    if grid.dense:
+        keep += [grid.cell_start, grid.cell_end]
+    search = lib.tsph_search_f32 if pos.dtype == torch.float32 else lib.tsph_search_f64
+    r2 = radius * radius
+    threads = max(1, torch.get_num_threads())
+    blocks = torch.linspace(0, n, min(n, 4 * threads) + 1).round().long().tolist()
+    ranges = list(zip(blocks[:-1], blocks[1:]))
+
+    def run_all(*out):
+        if threads == 1 or len(ranges) == 1:
+            return [search(ctypes.byref(g), xs.data_ptr(), length.data_ptr(), r2, s, e, *out) for s, e in ranges]
+        return list(_pool(threads).map(lambda se: search(ctypes.byref(g), xs.data_ptr(), length.data_ptr(), r2, *se, *out), ranges))
+
+    counts = torch.zeros(nr, dtype=torch.long)
+    run_all(counts.data_ptr(), None, None, None, None, None)
+    total = int(counts.sum())
+    offsets = torch.cumsum(counts, 0) - counts
+    i = torch.empty(total, dtype=torch.long)
+    j = torch.empty(total, dtype=torch.long)
+    r_ij = torch.empty((total, d), dtype=pos.dtype)
+    dist = torch.empty(total, dtype=pos.dtype)
+    if total:
+        run_all(None, offsets.data_ptr(), i.data_ptr(), j.data_ptr(), r_ij.data_ptr(), dist.data_ptr())
+    del keep
+    return Neighbors(i, j, r_ij, dist, n, radius)
+
+
+_POOL: Dict[str, object] = {}
+
+
+def _pool(threads):
+    """A thread pool kept between searches (one per process and thread count: a forked child
+    makes its own, since threads do not survive a fork)."""
+    key = f"{os.getpid()}:{threads}"
+    if key not in _POOL:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL.clear()
+        _POOL[key] = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="torchsph-search")
+    return _POOL[key]
+
+
 def _chunk_bounds(per_particle: torch.Tensor, budget: int):
     """Split ``0..N`` into consecutive ranges whose summed work stays near ``budget``."""
     n = per_particle.shape[0]
@@ -367,6 +470,7 @@ def _torch_cluster(pos, radius, batch, domain, receivers=None) -> Neighbors:
 
 BACKENDS: Dict[str, object] = {
     "cell_list": _cell_list,
+    "cell_list_compiled": _cell_list_compiled,
     "torch_cluster": _torch_cluster,
     "brute_force": _brute_force,
 }
@@ -392,8 +496,11 @@ def find_neighbors(
         receivers: only pairs whose receiver ``i`` is one of these particles (a boolean mask
             ``[N]`` or indices); senders are all particles. The solver uses it to search for
             fluid receivers only (static walls need no sums of their own).
-        backend: ``"auto"`` (the cell list), ``"cell_list"``, ``"torch_cluster"`` (non-periodic,
-            needs torch-cluster) or ``"brute_force"`` (O(N^2), for tests).
+        backend: ``"auto"`` (``"cell_list_compiled"`` on the CPU where it builds, else
+            ``"cell_list"``), ``"cell_list"`` (pure torch, any device: the reference),
+            ``"cell_list_compiled"`` (the same grid with its candidate loop in C, CPU only),
+            ``"torch_cluster"`` (non-periodic, needs torch-cluster) or ``"brute_force"``
+            (O(N^2), for tests).
 
     Returns:
         :class:`Neighbors` with pairs sorted by receiver ``i``, self pairs excluded.
@@ -430,5 +537,5 @@ def find_neighbors(
     if n == 0:
         return _empty(n, d, radius, pos)
     if backend == "auto":
-        backend = "cell_list"
+        backend = "cell_list_compiled" if pos.device.type == "cpu" and compiled_available() else "cell_list"
     return BACKENDS[backend](pos, radius, batch, domain, receivers)

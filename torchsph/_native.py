@@ -1,0 +1,111 @@
+"""The optional compiled inner loop of the cell-list search (``torchsph/csrc/cell_search.c``).
+
+Plain C, no Python or torch headers: it compiles in about a second with the system C compiler
+(``$CC``, else ``cc``) on first use, is cached under ``$TORCHSPH_CACHE_DIR`` (default
+``~/.cache/torchsph``) by a hash of its source and flags, and is called through :mod:`ctypes`,
+which releases the GIL, so a pool of threads runs it in parallel. Where no compiler works, or
+``TORCHSPH_NO_COMPILE=1`` is set, :func:`load` returns ``None`` and the search stays pure torch.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shlex
+import subprocess
+import sys
+import tempfile
+import threading
+from typing import Optional
+
+_SOURCE = os.path.join(os.path.dirname(__file__), "csrc", "cell_search.c")
+_FLAGS = ["-O3", "-fPIC", "-shared", "-std=c99", "-ffp-contract=off", "-fno-math-errno"]
+
+_lock = threading.Lock()
+_lib = None
+_error: Optional[str] = None
+_tried = False
+
+
+class Grid(ctypes.Structure):
+    """Mirror of ``grid_t`` in ``cell_search.c``."""
+
+    _fields_ = [
+        ("d", ctypes.c_int64),
+        ("sub", ctypes.c_int64),
+        ("cells_per_scene", ctypes.c_int64),
+        ("perm", ctypes.c_void_p),
+        ("skey", ctypes.c_void_p),
+        ("coords", ctypes.c_void_p),
+        ("ncell", ctypes.c_void_p),
+        ("wrap", ctypes.c_void_p),
+        ("cell_start", ctypes.c_void_p),
+        ("cell_end", ctypes.c_void_p),
+        ("rank", ctypes.c_void_p),
+        ("n", ctypes.c_int64),
+    ]
+
+
+def cache_dir() -> str:
+    root = os.environ.get("TORCHSPH_CACHE_DIR")
+    if not root:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        root = os.path.join(base, "torchsph")
+    return root
+
+
+def _compile() -> str:
+    with open(_SOURCE, "rb") as f:
+        source = f.read()
+    cc = shlex.split(os.environ.get("CC", "cc"))
+    tag = hashlib.sha256(source + " ".join(cc + _FLAGS).encode() + sys.platform.encode()).hexdigest()[:16]
+    root = cache_dir()
+    path = os.path.join(root, f"cell_search_{tag}.so")
+    if os.path.exists(path):
+        return path
+    os.makedirs(root, exist_ok=True)
+    # compile to a private name and rename: concurrent processes (torchrun ranks) never see a
+    # half-written library, and whichever finishes last replaces an identical file
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=root)
+    os.close(fd)
+    try:
+        proc = subprocess.run(cc + _FLAGS + [_SOURCE, "-o", tmp, "-lm"], capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"{' '.join(cc)} failed:\n{proc.stderr.strip()}")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def load():
+    """The compiled library, or ``None`` where it cannot be built (see :func:`error`)."""
+    global _lib, _error, _tried
+    with _lock:
+        if _tried:
+            return _lib
+        _tried = True
+        if os.environ.get("TORCHSPH_NO_COMPILE", "0") not in ("", "0"):
+            _error = "TORCHSPH_NO_COMPILE is set"
+            return None
+        try:
+            lib = ctypes.CDLL(_compile())
+            lib.tsph_grid_size.restype = ctypes.c_int64
+            if lib.tsph_grid_size() != ctypes.sizeof(Grid):
+                raise RuntimeError("grid_t layout differs between cell_search.c and torchsph/_native.py")
+            p, i64 = ctypes.c_void_p, ctypes.c_int64
+            for name, real in (("tsph_search_f32", ctypes.c_float), ("tsph_search_f64", ctypes.c_double)):
+                fn = getattr(lib, name)
+                fn.restype = i64
+                fn.argtypes = [ctypes.POINTER(Grid), p, p, real, i64, i64, p, p, p, p, p, p]
+            _lib = lib
+        except (OSError, RuntimeError, FileNotFoundError) as exc:
+            _error = str(exc)
+        return _lib
+
+
+def error() -> Optional[str]:
+    """Why :func:`load` returned ``None`` (after it has been called)."""
+    return _error

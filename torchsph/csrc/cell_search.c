@@ -1,0 +1,167 @@
+/* Fixed-radius neighbour search over a sorted uniform grid: the inner loop of the cell list.
+ *
+ * The grid is built in torch (torchsph/neighbors.py, class _Grid): particles sorted by a linear
+ * cell key whose fastest axis is the "row" axis, a per-cell [start, end) table into the sorted
+ * order (or, for a sparse grid, the sorted keys to binary-search). This file only walks the
+ * candidate runs of each receiver and tests |x_i - x_j| < radius exactly, in the positions'
+ * own precision and with the same operation order as the pure-torch cell list (compile with
+ * -ffp-contract=off), so both backends return the same pairs.
+ *
+ * One call handles the receivers at sorted positions [s_begin, s_end). With out_j == NULL it
+ * counts each receiver's neighbours into counts[rank]; otherwise it writes them from
+ * offsets[rank] on. rank maps a particle to its output slot (-1: not a receiver).
+ * Each receiver's pairs come in sorted-grid order, so the result does not depend on how the
+ * sorted range is split between threads.
+ */
+#include <math.h>
+#include <stdint.h>
+#include <stddef.h>
+
+#define MAXD 3
+#define MAXC 64 /* cells per axis a stencil may visit (2 sub + 1, deduplicated) */
+
+typedef struct {
+    int64_t d, sub, cells_per_scene;
+    const int64_t *perm;       /* [n] sorted position -> particle index */
+    const int64_t *skey;       /* [n] sorted cell keys */
+    const int64_t *coords;     /* [n, d] cell coordinates in sorted order, key axis order */
+    const int64_t *ncell;      /* [d] cells per axis, key order (slowest first, row axis last) */
+    const int64_t *wrap;       /* [d] 1 where the key-order axis is periodic */
+    const int64_t *cell_start; /* dense [cells] table, or NULL: binary search in skey */
+    const int64_t *cell_end;
+    const int64_t *rank;       /* [n] particle -> receiver slot or -1; NULL: slot = index */
+    int64_t n;
+} grid_t;
+
+static int64_t lower_bound(const int64_t *a, int64_t n, int64_t v) {
+    int64_t lo = 0, hi = n;
+    while (lo < hi) {
+        int64_t mid = lo + (hi - lo) / 2;
+        if (a[mid] < v) lo = mid + 1; else hi = mid;
+    }
+    return lo;
+}
+
+static void run_range(const grid_t *g, int64_t klo, int64_t khi, int64_t *start, int64_t *end) {
+    if (g->cell_start) {
+        *start = g->cell_start[klo];
+        *end = g->cell_end[khi];
+    } else {
+        *start = lower_bound(g->skey, g->n, klo);
+        *end = lower_bound(g->skey, g->n, khi + 1);
+    }
+}
+
+/* cells visited along a slow axis: c - sub .. c + sub, clipped, or wrapped and deduplicated.
+ * Wrapped axes go through the offsets in the pure-torch order (offsets taken modulo m and
+ * sorted: 0 .. sub, then -sub .. -1), so both backends list each receiver's pairs alike. */
+static int64_t axis_cells(int64_t c, int64_t m, int64_t sub, int64_t wrap, int64_t *out) {
+    int64_t k = 0;
+    if (wrap && 2 * sub + 1 >= m) {
+        for (int64_t v = 0; v < m; ++v) out[k++] = (c + v) % m;
+        return k;
+    }
+    if (wrap) {
+        for (int64_t o = 0; o <= sub; ++o) out[k++] = (c + o) % m;
+        for (int64_t o = -sub; o < 0; ++o) out[k++] = (c + o + m) % m;
+        return k;
+    }
+    for (int64_t o = -sub; o <= sub; ++o)
+        if (c + o >= 0 && c + o < m) out[k++] = c + o;
+    return k;
+}
+
+/* runs [lo, hi] (inclusive) along the row axis */
+static int64_t row_spans(int64_t c, int64_t m, int64_t sub, int64_t wrap, int64_t *lo, int64_t *hi) {
+    if (wrap && 2 * sub + 1 >= m) { lo[0] = 0; hi[0] = m - 1; return 1; }
+    int64_t k = 0;
+    lo[k] = c - sub < 0 ? 0 : c - sub;
+    hi[k] = c + sub > m - 1 ? m - 1 : c + sub;
+    ++k;
+    if (wrap && c - sub < 0) { lo[k] = c - sub + m; hi[k] = m - 1; ++k; }
+    if (wrap && c + sub >= m) { lo[k] = 0; hi[k] = c + sub - m; ++k; }
+    return k;
+}
+
+/* The candidate loop, specialised on the dimension D and on whether any axis is periodic. */
+#define DEFINE_KERNEL(NAME, T, ROUND, SQRT, D, PERIODIC)                                            \
+static int64_t NAME(const grid_t *g, const T *xs, const T *length, T r2, int64_t s_begin,           \
+                    int64_t s_end, int64_t *counts, const int64_t *offsets, int64_t *out_i,         \
+                    int64_t *out_j, T *out_r, T *out_dist) {                                        \
+    const int64_t sub = g->sub, nslow = D - 1;                                                      \
+    int64_t total = 0;                                                                              \
+    int64_t cells[MAXD - 1][MAXC], ncells[MAXD - 1], lo[3], hi[3];                                  \
+    for (int64_t s = s_begin; s < s_end; ++s) {                                                     \
+        const int64_t i = g->perm[s];                                                               \
+        const int64_t slot = g->rank ? g->rank[i] : i;                                              \
+        if (slot < 0) continue;                                                                     \
+        const int64_t *c = g->coords + s * D;                                                       \
+        const int64_t base0 = g->skey[s] / g->cells_per_scene;                                      \
+        for (int64_t a = 0; a < nslow; ++a)                                                         \
+            ncells[a] = axis_cells(c[a], g->ncell[a], sub, g->wrap[a], cells[a]);                   \
+        const int64_t mrow = g->ncell[D - 1];                                                       \
+        const int64_t nspan = row_spans(c[D - 1], mrow, sub, g->wrap[D - 1], lo, hi);               \
+        T xi[D];                                                                                    \
+        for (int a = 0; a < D; ++a) xi[a] = xs[s * D + a];                                          \
+        int64_t found = 0, w = offsets ? offsets[slot] : 0;                                         \
+        int64_t ncombo = 1;                                                                         \
+        for (int64_t a = 0; a < nslow; ++a) ncombo *= ncells[a];                                    \
+        for (int64_t combo = 0; combo < ncombo; ++combo) {                                          \
+            int64_t rem = combo, key = base0, idx[MAXD - 1];                                        \
+            for (int64_t a = nslow - 1; a >= 0; --a) { idx[a] = rem % ncells[a]; rem /= ncells[a]; } \
+            for (int64_t a = 0; a < nslow; ++a) key = key * g->ncell[a] + cells[a][idx[a]];         \
+            key *= mrow;                                                                            \
+            for (int64_t sp = 0; sp < nspan; ++sp) {                                                \
+                int64_t start, end;                                                                 \
+                run_range(g, key + lo[sp], key + hi[sp], &start, &end);                             \
+                for (int64_t t = start; t < end; ++t) {                                             \
+                    const T *xj = xs + t * D;                                                       \
+                    T diff[D];                                                                      \
+                    T d2 = 0;                                                                       \
+                    for (int a = 0; a < D; ++a) {                                                   \
+                        T v = xi[a] - xj[a];                                                        \
+                        if (PERIODIC && length[a] > 0) v = v - ROUND(v / length[a]) * length[a];    \
+                        diff[a] = v;                                                                \
+                        d2 = a == 0 ? v * v : d2 + v * v;                                           \
+                    }                                                                               \
+                    if (!out_j) { found += (d2 < r2) & (t != s); continue; }                        \
+                    if (!(d2 < r2) || t == s) continue;                                             \
+                    out_i[w] = i;                                                                   \
+                    out_j[w] = g->perm[t];                                                          \
+                    for (int a = 0; a < D; ++a) out_r[w * D + a] = diff[a];                         \
+                    out_dist[w] = SQRT(d2);                                                         \
+                    ++w;                                                                            \
+                    ++found;                                                                        \
+                }                                                                                   \
+            }                                                                                       \
+        }                                                                                           \
+        if (!out_j) counts[slot] = found;                                                           \
+        total += found;                                                                             \
+    }                                                                                               \
+    return total;                                                                                   \
+}
+
+#define DEFINE_SEARCH(NAME, T, ROUND, SQRT)                                                         \
+DEFINE_KERNEL(NAME##_2, T, ROUND, SQRT, 2, 0)                                                       \
+DEFINE_KERNEL(NAME##_2p, T, ROUND, SQRT, 2, 1)                                                      \
+DEFINE_KERNEL(NAME##_3, T, ROUND, SQRT, 3, 0)                                                       \
+DEFINE_KERNEL(NAME##_3p, T, ROUND, SQRT, 3, 1)                                                      \
+int64_t NAME(const grid_t *g, const T *xs, const T *length, T r2, int64_t s_begin, int64_t s_end,   \
+             int64_t *counts, const int64_t *offsets, int64_t *out_i, int64_t *out_j, T *out_r,     \
+             T *out_dist) {                                                                         \
+    int periodic = 0;                                                                               \
+    for (int64_t a = 0; a < g->d; ++a) periodic |= length[a] > 0;                                   \
+    if (g->d == 2)                                                                                  \
+        return (periodic ? NAME##_2p : NAME##_2)(g, xs, length, r2, s_begin, s_end, counts,         \
+                                                 offsets, out_i, out_j, out_r, out_dist);           \
+    if (g->d == 3)                                                                                  \
+        return (periodic ? NAME##_3p : NAME##_3)(g, xs, length, r2, s_begin, s_end, counts,         \
+                                                 offsets, out_i, out_j, out_r, out_dist);           \
+    return -1;                                                                                      \
+}
+
+DEFINE_SEARCH(tsph_search_f32, float, nearbyintf, sqrtf)
+DEFINE_SEARCH(tsph_search_f64, double, nearbyint, sqrt)
+
+/* the layout of grid_t, checked from Python before the first call */
+int64_t tsph_grid_size(void) { return (int64_t)sizeof(grid_t); }
