@@ -233,3 +233,39 @@ def test_scene_reductions():
     torch.testing.assert_close(ops.scene_mean(v, batch, 2), torch.tensor([2.0, 4.0]))
     mask = torch.tensor([True, False, False, True, True])
     torch.testing.assert_close(ops.scene_mean(v, batch, 2, mask), torch.tensor([1.0, 5.0]))
+
+
+# ------------------------------------------------------------------------------ CSR pair sums
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_csr_pair_sums_equal_scatter_sums(dim):
+    """PairCSR products against gather + index_add_ on the same pairs: plain sums with one and
+    several columns, the density, and the velocity gradient with a sender weight."""
+    pos, nb, k, mass = setup(dim, jitter=0.3, seed=4)
+    g = torch.Generator().manual_seed(8)
+    csr = ops.PairCSR(nb)
+    w = torch.rand(len(nb), generator=g, dtype=torch.float64)
+    x = torch.randn(pos.shape[0], 3, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(csr.sum(w, x[:, 0]), ops.scatter_sum(w * x[nb.j, 0], nb.i, nb.num_nodes))
+    torch.testing.assert_close(csr.sum(w, x), ops.scatter_sum(w.unsqueeze(1) * x[nb.j], nb.i, nb.num_nodes))
+    torch.testing.assert_close(ops.density(nb, mass, k, csr=csr), ops.density(nb, mass, k), rtol=1e-13, atol=0)
+    rho = ops.density(nb, mass, k)
+    gw = ops.kernel_gradients(nb, k)
+    vel = torch.randn(pos.shape[0], dim, generator=g, dtype=torch.float64)
+    weight = (torch.rand(pos.shape[0], generator=g) < 0.7).double()
+    ref = ops.velocity_gradient(nb, mass, rho, vel, gw, weight=weight)
+    torch.testing.assert_close(ops.velocity_gradient(nb, mass, rho, vel, gw, csr=csr, weight=weight), ref)
+    # the weight selects senders: the same as dropping the pairs of zero-weight senders
+    keep = weight[nb.j] > 0
+    torch.testing.assert_close(ref, ops.velocity_gradient(nb.select(keep), mass, rho, vel, gw[keep]))
+    # the axis matrices are built once per gradient tensor
+    assert csr.axis_matrices(gw) is csr.axis_matrices(gw)
+
+
+def test_csr_needs_pairs_sorted_by_receiver():
+    pos, nb, _, _ = setup(2)
+    flipped = nb.select(torch.ones(len(nb), dtype=torch.bool))
+    flipped.i, flipped.j = flipped.i.flip(0), flipped.j.flip(0)
+    with pytest.raises(ValueError, match="sorted by receiver"):
+        ops.PairCSR(flipped)

@@ -8,12 +8,12 @@ one for the pressure acceleration, one for its density change.
 
 from __future__ import annotations
 
-import warnings
+from typing import Optional
 
 import torch
 
 from .neighbors import Neighbors
-from .ops import scatter_sum
+from .ops import PairCSR, scatter_sum
 
 
 class IISPHOperator:
@@ -26,63 +26,59 @@ class IISPHOperator:
         gradW: ``gradW_ij`` per pair ``[E, d]``.
         fluid: fluid mask ``[N]``.
         dt: the time step.
-        layout: ``"csr"`` (default): the pair coefficients are stored once per step as CSR
-            sparse matrices and each application is a few sparse matrix-vector products
-            (bandwidth bound, about 4x faster on CPU); ``"scatter"``: gather and
+        layout: ``"csr"`` (default): the kernel gradients are stored once per step as one CSR
+            sparse matrix per axis (:class:`torchsph.ops.PairCSR`) and each application is a
+            few sparse matrix-vector products (bandwidth bound, about 4x faster on CPU);
+            ``"scatter"``: gather and
             ``index_add_`` over the pairs, the plain reference path. Both give the same result
             (tested); ``"csr"`` needs the pairs sorted by receiver, as ``find_neighbors`` returns them.
+        csr: the step's :class:`torchsph.ops.PairCSR` to share (built here if not given).
     """
 
     LAYOUTS = ("csr", "scatter")
 
-    def __init__(self, nbrs: Neighbors, mass, rho, gradW, fluid, dt: float, layout: str = "csr"):
+    def __init__(self, nbrs: Neighbors, mass, rho, gradW, fluid, dt: float, layout: str = "csr",
+                 csr: Optional[PairCSR] = None):
         if layout not in self.LAYOUTS:
             raise ValueError(f"unknown operator layout {layout!r}; valid layouts are: {', '.join(self.LAYOUTS)}")
         self.i, self.j, self.n = nbrs.i, nbrs.j, nbrs.num_nodes
         self.dt = float(dt)
         self.fluid = fluid
-        self.c = mass[self.j].unsqueeze(1) * gradW  # c_ij = m_j gradW_ij  [E, d]
-        self.C = scatter_sum(self.c, self.i, self.n)  # C_i = sum_j m_j gradW_ij  [N, d]
+        self.mass = mass
+        self.layout = layout
         fl = fluid.to(rho.dtype)
         self.inv_rho2 = fl / (rho * rho)  # 1 / rho_i^2 on fluid rows, 0 on boundary rows
-        # a_ii = dt^2 [ d_ii . C_i - sum_{j fluid} m_j d_ji . gradW_ij ],
-        # d_ii = -C_i / rho_i^2, d_ji = m_i / rho_i^2 gradW_ij (the p_i part of a^p_j)
-        fluid_j = fluid[self.j].to(rho.dtype)
-        g2 = scatter_sum(mass[self.j] * fluid_j * (gradW * gradW).sum(1), self.i, self.n)
-        self.diag = -(self.dt**2) * self.inv_rho2 * ((self.C * self.C).sum(1) + mass * g2)
-        self.layout = layout
+        g2_pair = (gradW * gradW).sum(1)
         if layout == "csr":
-            self._build_csr()
-
-    def _build_csr(self):
-        i, j, c, n = self.i, self.j, self.c, self.n
-        d = c.shape[1]
-        if i.numel() > 1 and not bool((i[1:] >= i[:-1]).all()):
-            raise ValueError("the csr operator needs pairs sorted by receiver i; use layout='scatter'")
-        crow = torch.zeros(n + 1, dtype=torch.long, device=i.device)
-        crow[1:] = torch.cumsum(torch.bincount(i, minlength=n), 0)
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
-            # per axis a: (G_a P)_i = sum_j c_ij[a] P_j
-            self._G = [
-                torch.sparse_csr_tensor(crow, j, c[:, a].contiguous(), size=(n, n), check_invariants=False)
-                for a in range(d)
-            ]
-            # (D v)_i = sum_j c_ij . v_j, v flattened to [N d]
-            cols = (j.unsqueeze(1) * d + torch.arange(d, device=j.device)).reshape(-1)
-            self._D = torch.sparse_csr_tensor(crow * d, cols, c.reshape(-1), size=(n, n * d), check_invariants=False)
+            # per axis a: G_a[i, j] = gradW_ij[a]; every sum over c_ij = m_j gradW_ij is G_a @ (m x)
+            self.csr = csr if csr is not None else PairCSR(nbrs)
+            self._G = self.csr.axis_matrices(gradW)
+            self.C = torch.stack([PairCSR.mul(g, mass) for g in self._G], dim=1)  # C_i = sum_j m_j gradW_ij
+            g2 = self.csr.sum(g2_pair, mass * fl)
+        else:
+            self.c = mass[self.j].unsqueeze(1) * gradW  # c_ij = m_j gradW_ij  [E, d]
+            self.C = scatter_sum(self.c, self.i, self.n)
+            g2 = scatter_sum(mass[self.j] * fl[self.j] * g2_pair, self.i, self.n)
+        # a_ii = dt^2 [ d_ii . C_i - sum_{j fluid} m_j d_ji . gradW_ij ],
+        # d_ii = -C_i / rho_i^2, d_ji = m_i / rho_i^2 gradW_ij (the p_i part of a^p_j);
+        # g2_i = sum_{j fluid} m_j |gradW_ij|^2
+        self.diag = -(self.dt**2) * self.inv_rho2 * ((self.C * self.C).sum(1) + mass * g2)
 
     def _sum_c_P(self, P):
         """``sum_j c_ij P_j`` ``[N, d]``."""
         if self.layout == "csr":
-            col = P.unsqueeze(1)
-            return torch.cat([torch.sparse.mm(g, col) for g in self._G], dim=1)
+            mP = self.mass * P
+            return torch.stack([PairCSR.mul(g, mP) for g in self._G], dim=1)
         return scatter_sum(self.c * P[self.j].unsqueeze(1), self.i, self.n)
 
     def _sum_c_dot_v(self, v):
         """``sum_j c_ij . v_j`` ``[N]``."""
         if self.layout == "csr":
-            return torch.sparse.mm(self._D, v.reshape(-1, 1)).squeeze(1)
+            mv = self.mass.unsqueeze(1) * v
+            out = PairCSR.mul(self._G[0], mv[:, 0])
+            for a in range(1, len(self._G)):
+                out = out + PairCSR.mul(self._G[a], mv[:, a])
+            return out
         return scatter_sum((self.c * v[self.j]).sum(1), self.i, self.n)
 
     def acceleration(self, p: torch.Tensor) -> torch.Tensor:

@@ -12,6 +12,7 @@ cross scenes, so a batched evaluation equals the per-scene ones.
 
 from __future__ import annotations
 
+import warnings
 from typing import Optional
 
 import torch
@@ -24,6 +25,54 @@ def scatter_sum(src: torch.Tensor, index: torch.Tensor, dim_size: int) -> torch.
     """``out[k] = sum of src[e] over e with index[e] == k``; ``out`` has ``dim_size`` rows."""
     out = src.new_zeros((dim_size, *src.shape[1:]))
     return out.index_add_(0, index, src)
+
+
+class PairCSR:
+    """The pair list as the sparsity pattern of CSR matrices (row ``i``, column ``j``, one entry
+    per pair), so that a pair sum ``out_i = sum_j w_ij x_j`` is one sparse matrix product
+    ``W @ x``. Built once per step and shared by every sum of the step: the density, the
+    pressure operator and the velocity gradient. The products are bandwidth bound (the
+    column indices are read once per product; several columns of ``x`` cost about as much as
+    one) and several times faster on the CPU than gathering ``x_j`` and ``index_add_``. Needs
+    the pairs sorted by receiver, as :func:`torchsph.find_neighbors` returns them.
+    """
+
+    def __init__(self, nbrs: Neighbors):
+        i, j, n = nbrs.i, nbrs.j, nbrs.num_nodes
+        if i.numel() > 1 and not bool((i[1:] >= i[:-1]).all()):
+            raise ValueError("PairCSR needs pairs sorted by receiver i (as find_neighbors returns them)")
+        # 32-bit indices where they fit: less to read per product
+        itype = torch.int32 if max(n, i.numel()) < 2**31 - 1 else torch.long
+        crow = torch.zeros(n + 1, dtype=torch.long, device=i.device)
+        crow[1:] = torch.cumsum(torch.bincount(i, minlength=n), 0)
+        self.crow, self.col, self.n = crow.to(itype), j.to(itype), n
+        self._axis_src, self._axis = None, None
+
+    def axis_matrices(self, per_pair: torch.Tensor):
+        """One matrix per column of ``per_pair [E, d]`` (e.g. ``gradW_ij``), kept for the
+        tensor last asked for, so the operator and the velocity gradient of a step share them."""
+        if self._axis_src is not per_pair:
+            self._axis = [self.matrix(per_pair[:, a]) for a in range(per_pair.shape[1])]
+            self._axis_src = per_pair
+        return self._axis
+
+    def matrix(self, w: torch.Tensor) -> torch.Tensor:
+        """The sparse ``[N, N]`` matrix with entry ``w[e]`` at ``(i[e], j[e])``."""
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+            return torch.sparse_csr_tensor(self.crow, self.col, w.contiguous(), size=(self.n, self.n),
+                                           check_invariants=False)
+
+    @staticmethod
+    def mul(matrix: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``matrix @ x`` for ``x`` of shape ``[N]`` or ``[N, k]``."""
+        if x.dim() == 1:
+            return torch.sparse.mm(matrix, x.unsqueeze(1)).squeeze(1)
+        return torch.sparse.mm(matrix, x.contiguous())
+
+    def sum(self, w: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``out_i = sum_j w_ij x_j`` (``x [N]`` or ``[N, k]``)."""
+        return self.mul(self.matrix(w), x)
 
 
 def scene_sum(values: torch.Tensor, batch: torch.Tensor, num_scenes: int) -> torch.Tensor:
@@ -51,10 +100,14 @@ def kernel_gradients(nbrs: Neighbors, kernel: Kernel) -> torch.Tensor:
     return kernel.grad(nbrs.r_ij, nbrs.distance)
 
 
-def density(nbrs: Neighbors, mass: torch.Tensor, kernel: Kernel, W: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """``rho_i = m_i W(0) + sum_j m_j W_ij`` ``[N]`` (self term plus fluid and boundary neighbours)."""
+def density(nbrs: Neighbors, mass: torch.Tensor, kernel: Kernel, W: Optional[torch.Tensor] = None,
+            csr: Optional[PairCSR] = None) -> torch.Tensor:
+    """``rho_i = m_i W(0) + sum_j m_j W_ij`` ``[N]`` (self term plus fluid and boundary neighbours).
+    With ``csr`` (the step's :class:`PairCSR`) the sum is one sparse product, else a scatter."""
     if W is None:
         W = kernel_values(nbrs, kernel)
+    if csr is not None:
+        return mass * kernel.W0() + csr.sum(W, mass)
     return mass * kernel.W0() + scatter_sum(mass[nbrs.j] * W, nbrs.i, nbrs.num_nodes)
 
 
@@ -102,15 +155,27 @@ def divergence(
 
 
 def velocity_gradient(
-    nbrs: Neighbors, mass: torch.Tensor, rho: torch.Tensor, vel: torch.Tensor, gradW: torch.Tensor
+    nbrs: Neighbors, mass: torch.Tensor, rho: torch.Tensor, vel: torch.Tensor, gradW: torch.Tensor,
+    *, csr: Optional[PairCSR] = None, weight: Optional[torch.Tensor] = None,
 ) -> torch.Tensor:
     """Velocity gradient (paper eq. 19) ``[N, d, d]``:
-    ``(grad v)_i = (1/rho_i) sum_j m_j (v_j - v_i) (outer) gradW_ij``.
+    ``(grad v)_i = (1/rho_i) sum_j m_j w_j (v_j - v_i) (outer) gradW_ij``.
 
     Row ``a`` is velocity component ``a``, column ``b`` the derivative direction ``b``, so
-    ``v(x_i + dx) ~ v_i + (grad v)_i @ dx``.
+    ``v(x_i + dx) ~ v_i + (grad v)_i @ dx``. ``weight [N]`` (default 1) selects senders: the
+    solver passes the fluid mask, so that the gradient is taken over fluid neighbours only.
+    With ``csr`` (the step's :class:`PairCSR`, or an object with the per-axis gradient
+    it is ``d`` sparse products of ``d + 1`` columns:
+    ``sum_j G_b[i, j] (m w v_a)_j - v_i[a] sum_j G_b[i, j] (m w)_j``.
     """
+    mw = mass if weight is None else mass * weight
+    if csr is not None:
+        G = csr.axis_matrices(gradW)
+        cols = torch.cat([mw.unsqueeze(1) * vel, mw.unsqueeze(1)], dim=1)  # [N, d + 1]
+        parts = [PairCSR.mul(Gb, cols) for Gb in G]  # d x [N, d + 1]
+        g = torch.stack([q[:, :-1] - vel * q[:, -1:] for q in parts], dim=2)  # [N, a, b]
+        return g / rho.view(-1, 1, 1)
     dv = vel[nbrs.j] - vel[nbrs.i]
     outer = dv.unsqueeze(2) * gradW.unsqueeze(1)
-    g = scatter_sum(mass[nbrs.j].view(-1, 1, 1) * outer, nbrs.i, nbrs.num_nodes)
+    g = scatter_sum(mw[nbrs.j].view(-1, 1, 1) * outer, nbrs.i, nbrs.num_nodes)
     return g / rho.view(-1, 1, 1)

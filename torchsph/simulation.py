@@ -16,7 +16,7 @@ from .jacobi import JacobiSettings, relaxed_jacobi
 from .iisph import IISPHOperator
 from .kernels import get_kernel
 from .neighbors import find_neighbors
-from .ops import density, kernel_gradients, scatter_sum, scene_mean, velocity_gradient
+from .ops import PairCSR, density, kernel_gradients, scatter_sum, scene_mean, velocity_gradient
 from .scenes import Scene, make_scene
 from .source_terms import get_source_term
 from .state import ParticleState
@@ -147,9 +147,8 @@ class StepProblem:
 
     def velocity_gradient(self, v: torch.Tensor) -> torch.Tensor:
         """Eq. 19 over the fluid neighbours of ``x(t)``: ``[N, d, d]``."""
-        ff = self.fluid[self.nbrs.j]
-        sub = self.nbrs.select(ff)
-        g = velocity_gradient(sub, self.sim.state.mass, self.rho.clamp(min=1e-12), v, self.gradW[ff])
+        g = velocity_gradient(self.nbrs, self.sim.state.mass, self.rho.clamp(min=1e-12), v, self.gradW,
+                              csr=getattr(self.op, "csr", None), weight=self.fluid.to(v.dtype))
         return g * self.fluid_col.unsqueeze(2)
 
 
@@ -312,14 +311,16 @@ class Simulation:
             nbrs = find_neighbors(st.pos, self.kernel.support, batch=st.batch, domain=self.domain,
                                   receivers=st.fluid, backend=self.neighbor_backend)
         with self._timed(ms, "forces"):
-            rho = density(nbrs, st.mass, self.kernel)
+            # the pair list as CSR matrices, shared by the density, the operator and eq. 19
+            csr = PairCSR(nbrs) if self.operator == "csr" else None
+            rho = density(nbrs, st.mass, self.kernel, csr=csr)
             rho = torch.where(st.fluid, rho, torch.full_like(rho, self.rho0))
             dt = self.time_step()
             gradW = kernel_gradients(nbrs, self.kernel)
             ctx = dict(nbrs=nbrs, gradW=gradW, rho=rho, dt=dt)
             v_star = st.vel + dt * self._nonpressure(ctx)
         with self._timed(ms, "pressure"):
-            op = IISPHOperator(nbrs, st.mass, rho, gradW, st.fluid, dt, layout=self.operator)
+            op = IISPHOperator(nbrs, st.mass, rho, gradW, st.fluid, dt, layout=self.operator, csr=csr)
             problem = StepProblem(self, op, nbrs, gradW, rho, v_star, dt)
             update = self.source.advance(problem)
             ms.update(problem.ms)
