@@ -85,7 +85,7 @@ def run_one(backend, size, args):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="10000,100000,1000000", help="comma-separated particle counts")
-    ap.add_argument("--backends", default="cell_list,torch_cluster,brute_force")
+    ap.add_argument("--backends", default="cell_list_compiled,cell_list,torch_cluster,brute_force")
     ap.add_argument("--brute-max", type=int, default=20000, help="largest size for the O(N^2) backend")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--device", default="cpu")
@@ -123,17 +123,20 @@ def main(argv=None):
 
     print(f"\nNeighbour search, jittered 3D lattice (radius = 2 spacings), {args.dtype} on {args.device}, "
           f"{args.repeats} repeats (median); load average at start {load:.2f}; {platform.processor() or platform.machine()}\n")
-    print("| N | backend | pairs | median s | us / particle | peak MiB | bytes / particle | time vs cell_list |")
-    print("|---|---|---|---|---|---|---|---|")
+    anchor_us = 1e3 * ANCHOR["ms"] / ANCHOR["particles"]
+    print("| N | backend | pairs | median s | us / particle | peak MiB | bytes / particle | time vs cell_list | "
+          "per particle vs SPlisHSPlasH |")
+    print("|---|---|---|---|---|---|---|---|---|")
     ref = {r["size"]: r["median_s"] for r in results if r["backend"] == "cell_list" and "median_s" in r}
     for r in results:
         if "median_s" not in r:
-            print(f"| {r['size']} | {r['backend']} | failed: {r['error']} | | | | | |")
+            print(f"| {r['size']} | {r['backend']} | failed: {r['error']} | | | | | | |")
             continue
         n = r["n"]
         ratio = r["median_s"] / ref[r["size"]] if r["size"] in ref else float("nan")
         print(f"| {n} | {r['backend']} | {r['pairs']} | {r['median_s']:.4f} | {1e6 * r['median_s'] / n:.2f} | "
-              f"{r['peak_bytes'] / 2**20:.0f} | {r['peak_bytes'] / n:.0f} | {ratio:.2f} |")
+              f"{r['peak_bytes'] / 2**20:.0f} | {r['peak_bytes'] / n:.0f} | {ratio:.2f} | "
+              f"{1e6 * r['median_s'] / n / anchor_us:.2f} |")
     print(f"\nReference: {ANCHOR['source']}: {ANCHOR['ms']} ms for {ANCHOR['particles']} particles = "
           f"{1e3 * ANCHOR['ms'] / ANCHOR['particles']:.2f} us / particle (from the anchor runs, not measured here).")
     print("\nScaling exponent k in t ~ N^k (least squares over the sizes measured):")

@@ -34,9 +34,12 @@ from torchsph import Simulation, make_scene  # noqa: E402
 ANCHOR = os.path.join(HERE, "..", "..", "shared", "anchors", "splishsplash", "run_anchor.py")
 
 
-def run_torchsph(source, dt, args):
+def run_torchsph(source, dt, args, tol_di=None):
     scene = make_scene("corner_dam_3d", block=args.block, spacing=args.spacing, wall_gap=1.1)
-    sim = Simulation(scene, source=source, dt=dt, dtype=getattr(torch, args.dtype), solver={"min_iter": args.min_iter})
+    solver = {"min_iter": args.min_iter}
+    if tol_di is not None:
+        solver["tol_di"] = tol_di
+    sim = Simulation(scene, source=source, dt=dt, dtype=getattr(torch, args.dtype), solver=solver)
     rows = []
     for k in range(args.warmup + args.steps):
         info = sim.step()
@@ -45,7 +48,7 @@ def run_torchsph(source, dt, args):
     iters = [sum(v[0] for v in r.iterations.values()) for r in rows]
     pressure_ms = sum(r.ms["pressure"] for r in rows)
     return dict(
-        code="torchsph", method=source, dt=dt, fluid=scene.num_fluid, boundary=scene.num_boundary,
+        code="torchsph", method=source if tol_di is None else f"{source} (tol_di={tol_di:g})", dt=dt, fluid=scene.num_fluid, boundary=scene.num_boundary,
         ms_per_step=statistics.median(r.ms["total"] for r in rows),
         ms_neighbors=statistics.median(r.ms["neighbors"] for r in rows),
         ms_pressure=statistics.median(r.ms["pressure"] for r in rows),
@@ -90,6 +93,9 @@ def main(argv=None):
     ap.add_argument("--min-iter", type=int, default=2)
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"],
                     help="float32 matches SPlisHSPlasH's single-precision build")
+    ap.add_argument("--di-tols", default="0.0025",
+                    help="extra DI runs at these tol_di (comma-separated; empty: none), to compare with "
+                         "SPlisHSPlasH at an equal measured density error (it stops on a signed mean error)")
     ap.add_argument("--anchor-python", help="Python with pysplishsplash 2.19.0 (or $TORCHSPH_ANCHOR_PYTHON)")
     ap.add_argument("--timeout", type=float, default=900)
     ap.add_argument("--json", help="also write the raw results here")
@@ -102,6 +108,9 @@ def main(argv=None):
             t0 = time.perf_counter()
             results.append(run_torchsph(source, dt, args))
             print(f"  torchsph {source} dt={dt}: {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+        if "DI" in args.sources.split(","):
+            for tol in [float(x) for x in args.di_tols.split(",") if x.strip()]:
+                results.append(run_torchsph("DI", dt, args, tol_di=tol))
         anchor = run_anchor(dt, args)
         if anchor:
             results.append(anchor)

@@ -187,9 +187,9 @@ def test_sparse_grid_falls_back_to_search(backend):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("case", ["open", "periodic", "batch_receivers"])
 def test_compiled_equals_pure_torch_bit_for_bit(dtype, case):
-    """The compiled loop visits the same runs in the same order with the same arithmetic: the same
-    pairs in the same order and the same r_ij to the last bit; distances within an ulp (torch
-    sums the squares of r_ij in its own order)."""
+    """At the same cell size the compiled loop visits the same runs in the same order with the
+    same arithmetic: the same pairs in the same order and the same r_ij to the last bit;
+    distances within an ulp (torch sums the squares of r_ij in its own order)."""
     backend_ok("cell_list_compiled")
     g = torch.Generator().manual_seed(21)
     pos = torch.rand(3000, 3, generator=g).to(dtype)
@@ -199,11 +199,15 @@ def test_compiled_equals_pure_torch_bit_for_bit(dtype, case):
     if case == "batch_receivers":
         kw["batch"] = (torch.arange(3000) >= 1200).long()
         kw["receivers"] = torch.rand(3000, generator=g) < 0.5
-    a = find_neighbors(pos, 0.09, backend="cell_list", **kw)
-    b = find_neighbors(pos, 0.09, backend="cell_list_compiled", **kw)
-    for name in ("i", "j", "r_ij"):
-        assert torch.equal(getattr(a, name), getattr(b, name)), name
-    torch.testing.assert_close(a.distance, b.distance, rtol=2 * torch.finfo(dtype).eps, atol=0)
+    domain, batch = kw.get("domain"), kw.get("batch")
+    recv = kw["receivers"].nonzero().squeeze(1) if "receivers" in kw else None
+    pos = domain.wrap(pos) if domain is not None else pos
+    for sub in (1, 2):
+        a = _cell_list(pos, 0.09, batch, domain, recv, sub=sub)
+        b = _cell_list_compiled(pos, 0.09, batch, domain, recv, sub=sub)
+        for name in ("i", "j", "r_ij"):
+            assert torch.equal(getattr(a, name), getattr(b, name)), (name, sub)
+        torch.testing.assert_close(a.distance, b.distance, rtol=2 * torch.finfo(dtype).eps, atol=0)
 
 
 def test_compiled_threads_do_not_change_the_result():

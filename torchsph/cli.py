@@ -26,6 +26,7 @@ def _parse_sets(items):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .neighbors import BACKENDS
     from .scenes import SCENES
     from .source_terms import SOURCE_TERMS
 
@@ -46,7 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
     run.add_argument("--dtype", default="float64", choices=["float32", "float64"])
     run.add_argument("--frame-dt", type=float, help="write trajectory.npz with a frame every F seconds")
-    run.add_argument("--neighbor-backend", default="auto")
+    run.add_argument("--neighbor-backend", default="auto", choices=["auto", *BACKENDS],
+                     help="neighbour search (default auto: the compiled cell list on the CPU where a C "
+                          "compiler is found, else the pure-torch cell list)")
     run.add_argument("--out", required=True, help="output folder")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     tb = run.add_argument_group("TensorBoard (on by default: OUT/tensorboard; view with tensorboard --logdir OUT)")

@@ -285,10 +285,12 @@ def compiled_available() -> bool:
     return _native.load() is not None
 
 
-def _cell_list_compiled(pos, radius, batch, domain, receivers=None, *, sub: int = 2) -> Neighbors:
+def _cell_list_compiled(pos, radius, batch, domain, receivers=None, *, sub: int = 1) -> Neighbors:
     """The cell list with its candidate loop in C (``torchsph/csrc/cell_search.c``): the same
-    grid, the same exact test in the same precision, the same pairs as ``"cell_list"``; two
-    passes (count, then fill), each split over ``torch.get_num_threads()`` threads."""
+    grid and the same exact test in the same precision as ``"cell_list"`` (at equal ``sub``, the
+    same pairs in the same order); two passes (count, then fill), each split over
+    ``torch.get_num_threads()`` threads. Cells of the full radius (``sub=1``) suit the compiled
+    loop, which runs through the 3 cells of a row as one vectorised run."""
     if pos.device.type != "cpu":
         raise ValueError(
             f"backend 'cell_list_compiled' runs on the CPU, but pos is on {pos.device}; use "
@@ -308,7 +310,7 @@ def _cell_list_compiled(pos, radius, batch, domain, receivers=None, *, sub: int 
         return _empty(n, d, radius, pos)
     grid = _Grid(pos, radius, batch, domain, sub)
     perm = grid.perm.contiguous()
-    xs = pos.detach().index_select(0, perm).contiguous()
+    xs = pos.detach().index_select(0, perm).t().contiguous()  # [d, N]: one array per axis
     coords = torch.stack(grid.coords, 1).index_select(0, perm).contiguous()
     ncell = torch.tensor(grid.ncell, dtype=torch.long)
     wrap = torch.tensor(grid.wrap, dtype=torch.long)
@@ -338,7 +340,8 @@ def _cell_list_compiled(pos, radius, batch, domain, receivers=None, *, sub: int 
         keep += [grid.cell_start, grid.cell_end]
     search = lib.tsph_search_f32 if pos.dtype == torch.float32 else lib.tsph_search_f64
     r2 = radius * radius
-    threads = max(1, torch.get_num_threads())
+    # a thread handoff costs tens of microseconds: small searches stay on the calling thread
+    threads = max(1, torch.get_num_threads()) if n >= 8192 else 1
     blocks = torch.linspace(0, n, min(n, 4 * threads) + 1).round().long().tolist()
     ranges = list(zip(blocks[:-1], blocks[1:]))
 

@@ -7,6 +7,9 @@
  * own precision and with the same operation order as the pure-torch cell list (compile with
  * -ffp-contract=off), so both backends return the same pairs.
  *
+ * Positions come sorted and one array per axis (xs is [d, n]), so the count pass is a
+ * branch-free loop over each contiguous run that the compiler vectorises.
+ *
  * One call handles the receivers at sorted positions [s_begin, s_end). With out_j == NULL it
  * counts each receiver's neighbours into counts[rank]; otherwise it writes them from
  * offsets[rank] on. rank maps a particle to its output slot (-1: not a receiver).
@@ -102,7 +105,8 @@ static int64_t NAME(const grid_t *g, const T *xs, const T *length, T r2, int64_t
         const int64_t mrow = g->ncell[D - 1];                                                       \
         const int64_t nspan = row_spans(c[D - 1], mrow, sub, g->wrap[D - 1], lo, hi);               \
         T xi[D];                                                                                    \
-        for (int a = 0; a < D; ++a) xi[a] = xs[s * D + a];                                          \
+        const T *X[D];                                                                              \
+        for (int a = 0; a < D; ++a) { X[a] = xs + a * g->n; xi[a] = X[a][s]; }                      \
         int64_t found = 0, w = offsets ? offsets[slot] : 0;                                         \
         int64_t ncombo = 1;                                                                         \
         for (int64_t a = 0; a < nslow; ++a) ncombo *= ncells[a];                                    \
@@ -114,17 +118,31 @@ static int64_t NAME(const grid_t *g, const T *xs, const T *length, T r2, int64_t
             for (int64_t sp = 0; sp < nspan; ++sp) {                                                \
                 int64_t start, end;                                                                 \
                 run_range(g, key + lo[sp], key + hi[sp], &start, &end);                             \
+                if (!out_j) {                                                                       \
+                    /* count: a branch-free loop the compiler vectorises; the receiver itself      \
+                       (distance 0 < radius) is in its own run and is taken off after */           \
+                    int64_t hits = 0;                                                               \
+                    for (int64_t t = start; t < end; ++t) {                                         \
+                        T d2 = 0;                                                                   \
+                        for (int a = 0; a < D; ++a) {                                               \
+                            T v = xi[a] - X[a][t];                                                  \
+                            if (PERIODIC && length[a] > 0) v = v - ROUND(v / length[a]) * length[a]; \
+                            d2 = a == 0 ? v * v : d2 + v * v;                                       \
+                        }                                                                           \
+                        hits += d2 < r2;                                                            \
+                    }                                                                               \
+                    found += hits - (s >= start && s < end);                                        \
+                    continue;                                                                       \
+                }                                                                                   \
                 for (int64_t t = start; t < end; ++t) {                                             \
-                    const T *xj = xs + t * D;                                                       \
                     T diff[D];                                                                      \
                     T d2 = 0;                                                                       \
                     for (int a = 0; a < D; ++a) {                                                   \
-                        T v = xi[a] - xj[a];                                                        \
+                        T v = xi[a] - X[a][t];                                                      \
                         if (PERIODIC && length[a] > 0) v = v - ROUND(v / length[a]) * length[a];    \
                         diff[a] = v;                                                                \
                         d2 = a == 0 ? v * v : d2 + v * v;                                           \
                     }                                                                               \
-                    if (!out_j) { found += (d2 < r2) & (t != s); continue; }                        \
                     if (!(d2 < r2) || t == s) continue;                                             \
                     out_i[w] = i;                                                                   \
                     out_j[w] = g->perm[t];                                                          \
