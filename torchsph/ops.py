@@ -41,8 +41,10 @@ class PairCSR:
         i, j, n = nbrs.i, nbrs.j, nbrs.num_nodes
         if i.numel() > 1 and not bool((i[1:] >= i[:-1]).all()):
             raise ValueError("PairCSR needs pairs sorted by receiver i (as find_neighbors returns them)")
-        # 32-bit indices where they fit: less to read per product
-        itype = torch.int32 if max(n, i.numel()) < 2**31 - 1 else torch.long
+        # 32-bit indices on the CPU where they fit (MKL takes them; less to read per product);
+        # 64-bit elsewhere
+        small = max(n, i.numel()) < 2**31 - 1
+        itype = torch.int32 if small and i.device.type == "cpu" else torch.long
         crow = torch.zeros(n + 1, dtype=torch.long, device=i.device)
         crow[1:] = torch.cumsum(torch.bincount(i, minlength=n), 0)
         self.crow, self.col, self.n = crow.to(itype), j.to(itype), n
