@@ -24,6 +24,7 @@ def test_bench_neighbors_tiny(tmp_path):
     data = json.loads(path.read_text())
     by = {(r["backend"], r["size"]): r for r in data["results"]}
     assert by[("cell_list", 1000)]["pairs"] == by[("brute_force", 1000)]["pairs"] > 0
+    assert by[("cell_list_compiled", 1000)]["pairs"] == by[("brute_force", 1000)]["pairs"]
 
 
 def test_bench_solver_tiny(tmp_path):
@@ -32,7 +33,7 @@ def test_bench_solver_tiny(tmp_path):
                      "--json", str(path), "--anchor-python", "/nonexistent")
     assert "| dt (ms) | code |" in out.stdout
     data = json.loads(path.read_text())
-    assert {r["method"] for r in data["results"]} == {"DI", "VD", "VD+PS"}
+    assert {r["method"] for r in data["results"]} == {"DI", "VD", "VD+PS", "DI (tol_di=0.0025)"}
     assert all(r["iterations"] >= 2 for r in data["results"])
 
 
