@@ -514,3 +514,22 @@ def test_remove_scenes_from_a_batch():
     assert len(info.vmax) == 1
     with pytest.raises(ValueError, match="every scene"):
         together.remove_scenes([0])
+
+
+def test_warm_start_factor_per_solve():
+    """DI warm-starts from 0.5 p(t - dt) as the paper says; VD and PS (no factor in the paper)
+    from their full previous pressure, which needs fewer iterations for the same tolerance."""
+    c = SolverConfig()
+    assert (c.warm("DI"), c.warm("VD"), c.warm("PS")) == (0.5, 1.0, 1.0)
+    with pytest.raises(ValueError, match=r"warm_vd must lie in \[0, 1\]"):
+        SolverConfig(warm_vd=1.5)
+    iterations = {}
+    for warm in (0.0, 1.0):
+        sim = Simulation(make_scene("hydrostatic", dim=2, spacing=0.05), source="VD", dt=0.002,
+                         solver={"warm_vd": warm})
+        total = 0
+        for k in range(30):
+            info = sim.step()
+            total += info.iterations["VD"][0] if k >= 10 else 0
+        iterations[warm] = total
+    assert iterations[1.0] < 0.5 * iterations[0.0]

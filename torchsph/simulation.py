@@ -35,7 +35,12 @@ class SolverConfig:
     omega: float = 0.5  # relaxed Jacobi factor (paper section 4)
     min_iter: int = 2  # iterations always run (SPlisHSPlasH's default)
     max_iter: int = 100
-    warm_start: float = 0.5  # each solve starts from warm_start * its pressure of the previous step
+    # each solve starts from this factor times its own pressure of the previous step: DI as in
+    # the paper (section 4: p_i(t + dt) = 0.5 p_i(t)); the paper gives none for VD and PS, and
+    # a full warm start cuts their iterations 3-6x (docs/solver.md)
+    warm_di: float = 0.5
+    warm_vd: float = 1.0
+    warm_ps: float = 1.0
     residual: str = "mean"  # "mean" or "max" over the fluid of |s_i - (A p)_i| / rho0
     record_history: bool = False  # keep the residual of every iteration (SolveInfo.history)
 
@@ -52,6 +57,16 @@ class SolverConfig:
                 f"unknown solver setting(s) {', '.join(map(repr, unknown))}; valid settings are: {', '.join(sorted(names))}"
             )
         return cls(**d)
+
+    def __post_init__(self):
+        for name in ("warm_di", "warm_vd", "warm_ps"):
+            value = getattr(self, name)
+            if not (0.0 <= value <= 1.0):
+                raise ValueError(f"solver setting {name} must lie in [0, 1], got {value!r}")
+
+    def warm(self, solve: str) -> float:
+        """The warm-start factor of solve ``"DI"``, ``"VD"`` or ``"PS"``."""
+        return {"DI": self.warm_di, "VD": self.warm_vd, "PS": self.warm_ps}[solve]
 
     def settings(self, solve: str) -> JacobiSettings:
         tol = {"DI": self.tol_di, "VD": self.tol_vd, "PS": self.tol_ps}[solve]
@@ -128,7 +143,7 @@ class StepProblem:
             mean = scene_mean(rhs, sim.state.batch, sim.num_scenes, self.fluid)
             rhs = rhs - torch.where(sim.mean_free[sim.state.batch] & self.fluid, mean[sim.state.batch], torch.zeros_like(rhs))
         prev = sim.warm.get(name)
-        p0 = sim.config.warm_start * prev if prev is not None else torch.zeros_like(rhs)
+        p0 = sim.config.warm(name) * prev if prev is not None else torch.zeros_like(rhs)
         p, info = relaxed_jacobi(
             self.op.apply,
             self.op.diag,
