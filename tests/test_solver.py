@@ -517,10 +517,10 @@ def test_remove_scenes_from_a_batch():
 
 
 def test_warm_start_factor_per_solve():
-    """DI warm-starts from 0.5 p(t - dt) as the paper says; VD and PS (no factor in the paper)
-    from their full previous pressure, which needs fewer iterations for the same tolerance."""
-    c = SolverConfig()
-    assert (c.warm("DI"), c.warm("VD"), c.warm("PS")) == (0.5, 1.0, 1.0)
+    """Each solve warm-starts from 0.5 p(t - dt) by default (the paper's factor), settable per
+    solve; a larger factor needs fewer iterations for the same tolerance on a resting column."""
+    c = SolverConfig(warm_vd=0.8)
+    assert (c.warm("DI"), c.warm("VD"), c.warm("PS")) == (0.5, 0.8, 0.5)
     with pytest.raises(ValueError, match=r"warm_vd must lie in \[0, 1\]"):
         SolverConfig(warm_vd=1.5)
     iterations = {}

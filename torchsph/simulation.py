@@ -35,12 +35,12 @@ class SolverConfig:
     omega: float = 0.5  # relaxed Jacobi factor (paper section 4)
     min_iter: int = 2  # iterations always run (SPlisHSPlasH's default)
     max_iter: int = 100
-    # each solve starts from this factor times its own pressure of the previous step: DI as in
-    # the paper (section 4: p_i(t + dt) = 0.5 p_i(t)); the paper gives none for VD and PS, and
-    # a full warm start cuts their iterations 3-6x (docs/solver.md)
+    # each solve starts from this factor times its own pressure of the previous step: the
+    # paper's p_i(t + dt) = 0.5 p_i(t) (section 4, stated for DI) for all three; larger VD
+    # factors save iterations but kick splash particles (docs/solver.md, "Warm starts")
     warm_di: float = 0.5
-    warm_vd: float = 1.0
-    warm_ps: float = 1.0
+    warm_vd: float = 0.5
+    warm_ps: float = 0.5
     residual: str = "mean"  # "mean" or "max" over the fluid of |s_i - (A p)_i| / rho0
     record_history: bool = False  # keep the residual of every iteration (SolveInfo.history)
 
