@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from torchsph import KERNELS, get_kernel
+from torchsph.kernels import Kernel
 
 KERNEL_NAMES = sorted(KERNELS)
 # |sum_j h^d W_ij - 1| on a lattice of spacing h (support 2h); Wendland C2 needs a wider
@@ -67,6 +68,20 @@ def test_gradient_matches_finite_differences(name, dim):
         e[a] = eps
         fd = (kernel.W((x + e).norm(dim=1)) - kernel.W((x - e).norm(dim=1))) / (2 * eps)
         torch.testing.assert_close(grad[:, a], fd, atol=1e-6 * kernel.norm, rtol=1e-5)
+
+
+@pytest.mark.parametrize("name", KERNEL_NAMES)
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_closed_form_gradient_factor_equals_dW_over_r(name, dim, dtype):
+    """A kernel's own W'(r)/r against the generic dW(r) / r, over and beyond the support, and
+    a zero gradient for coincident points."""
+    kernel = get_kernel(name, dim, h=0.3)
+    r = torch.linspace(1e-4, 2.5 * 0.3, 2001, dtype=dtype)
+    torch.testing.assert_close(kernel.dW_over_r(r), Kernel.dW_over_r(kernel, r))
+    assert bool((kernel.dW_over_r(r)[r >= kernel.support] == 0).all())
+    zero = kernel.grad(torch.zeros(3, dim, dtype=dtype), torch.zeros(3, dtype=dtype))
+    assert bool((zero == 0).all()) and bool(torch.isfinite(kernel.dW_over_r(torch.zeros(1, dtype=dtype))).all())
 
 
 @pytest.mark.parametrize("name", KERNEL_NAMES)

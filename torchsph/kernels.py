@@ -72,14 +72,19 @@ class Kernel:
         """Radial derivative ``dW/dr`` at distance ``r``."""
         return (self.norm / self.h) * self._df(r / self.h)
 
+    def dW_over_r(self, r: torch.Tensor) -> torch.Tensor:
+        """``W'(r) / r``, the factor of ``r_ij`` in the gradient; finite at ``r = 0`` (where the
+        gradient is 0, as ``r_ij`` is). Kernels override it with a closed form that needs no
+        division by ``r``; this generic form is their test oracle."""
+        safe = torch.where(r > 0, r, torch.ones_like(r))
+        return torch.where(r > 0, self.dW(r) / safe, torch.zeros_like(r))
+
     def grad(self, r_ij: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
         """``grad_i W(|x_i - x_j|)`` for pair vectors ``r_ij [E, d]`` and distances ``r [E]``.
 
         Zero for coincident points (``r = 0``) instead of NaN.
         """
-        safe = torch.where(r > 0, r, torch.ones_like(r))
-        scale = torch.where(r > 0, self.dW(r) / safe, torch.zeros_like(r))
-        return r_ij * scale.unsqueeze(-1)
+        return r_ij * self.dW_over_r(r).unsqueeze(-1)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(dim={self.dim}, h={self.h:g})"
@@ -103,6 +108,15 @@ class CubicSpline(Kernel):
         outer = -0.75 * (2.0 - q).clamp(min=0.0) ** 2
         return torch.where(q < 1.0, inner, outer)
 
+    def dW_over_r(self, r):
+        # W'/r = norm / h^2 * (f'(q) / q): -3 + 2.25 q inside, -0.75 (2 - q)^2 / q outside
+        # (q >= 1 there, so the division is safe where it is used); fewer passes than dW / r
+        q = r * (1.0 / self.h)
+        c = self.norm / self.h**2
+        inner = q.mul(2.25 * c).sub_(3.0 * c)
+        outer = (2.0 - q).clamp_(min=0.0).square_().mul_(-0.75 * c).div_(q.clamp(min=1.0))
+        return torch.where(q < 1.0, inner, outer)
+
 
 @register_kernel("wendland_c2")
 class WendlandC2(Kernel):
@@ -119,3 +133,8 @@ class WendlandC2(Kernel):
     def _df(self, q):
         t = (1.0 - 0.5 * q).clamp(min=0.0)
         return -5.0 * q * t**3
+
+    def dW_over_r(self, r):
+        # W'/r = norm / h^2 * (-5 t^3), t = (1 - q/2)_+: no division at all
+        t = (r * (-0.5 / self.h)).add_(1.0).clamp_(min=0.0)
+        return t.pow_(3).mul_(-5.0 * self.norm / self.h**2)
