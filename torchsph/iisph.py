@@ -29,9 +29,9 @@ class IISPHOperator:
         layout: ``"csr"`` (default): the kernel gradients are stored once per step as one CSR
             sparse matrix per axis (:class:`torchsph.ops.PairCSR`) and each application is a
             few sparse matrix-vector products (bandwidth bound, about 4x faster on CPU);
-            ``"scatter"``: gather and
-            ``index_add_`` over the pairs, the plain reference path. Both give the same result
-            (tested); ``"csr"`` needs the pairs sorted by receiver, as ``find_neighbors`` returns them.
+            ``"scatter"``: gather and ``index_add_`` over the pairs, the plain reference path.
+            Both give the same result (tested); ``"csr"`` needs the pairs sorted by receiver,
+            as ``find_neighbors`` returns them.
         csr: the step's :class:`torchsph.ops.PairCSR` to share (built here if not given).
     """
 

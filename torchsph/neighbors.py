@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import ctypes
 import itertools
+import math
 import os
 from dataclasses import dataclass
 from typing import Dict, Optional
@@ -309,35 +310,26 @@ def _cell_list_compiled(pos, radius, batch, domain, receivers=None, *, sub: int 
     if nr == 0:
         return _empty(n, d, radius, pos)
     grid = _Grid(pos, radius, batch, domain, sub)
-    perm = grid.perm.contiguous()
+    # every tensor the C code reads is held by a local name (or by grid) until the calls return
+    perm, skey = grid.perm.contiguous(), grid.sorted_key.contiguous()
     xs = pos.detach().index_select(0, perm).t().contiguous()  # [d, N]: one array per axis
     coords = torch.stack(grid.coords, 1).index_select(0, perm).contiguous()
     ncell = torch.tensor(grid.ncell, dtype=torch.long)
     wrap = torch.tensor(grid.wrap, dtype=torch.long)
-    length = torch.zeros(d, dtype=pos.dtype)
-    if domain is not None:
-        for a in range(d):
-            if domain.periodic[a]:
-                length[a] = domain.size[a]
+    periodic = domain.periodic if domain is not None else (False,) * d
+    length = torch.tensor([domain.size[a] if periodic[a] else 0.0 for a in range(d)], dtype=pos.dtype)
     rank = None
     if receivers is not None:
         rank = torch.full((n,), -1, dtype=torch.long)
         rank[receivers] = torch.arange(nr)
-    cells_per_scene = 1
-    for m in grid.ncell:
-        cells_per_scene *= m
-    keep = [perm, xs, coords, ncell, wrap, length, rank, grid.sorted_key]  # alive during the calls
 
     def ptr(t):
         return None if t is None else t.data_ptr()
 
     g = _native.Grid(
-        d, sub, cells_per_scene, ptr(perm), ptr(grid.sorted_key.contiguous()), ptr(coords), ptr(ncell),
-        ptr(wrap), ptr(grid.cell_start) if grid.dense else None, ptr(grid.cell_end) if grid.dense else None,
-        ptr(rank), n,
+        d, sub, math.prod(grid.ncell), ptr(perm), ptr(skey), ptr(coords), ptr(ncell), ptr(wrap),
+        ptr(grid.cell_start) if grid.dense else None, ptr(grid.cell_end) if grid.dense else None, ptr(rank), n,
     )
-    if grid.dense:
-        keep += [grid.cell_start, grid.cell_end]
     search = lib.tsph_search_f32 if pos.dtype == torch.float32 else lib.tsph_search_f64
     r2 = radius * radius
     # a thread handoff costs tens of microseconds: small searches stay on the calling thread
@@ -360,7 +352,6 @@ def _cell_list_compiled(pos, radius, batch, domain, receivers=None, *, sub: int 
     dist = torch.empty(total, dtype=pos.dtype)
     if total:
         run_all(None, offsets.data_ptr(), i.data_ptr(), j.data_ptr(), r_ij.data_ptr(), dist.data_ptr())
-    del keep
     return Neighbors(i, j, r_ij, dist, n, radius)
 
 

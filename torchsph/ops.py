@@ -166,8 +166,8 @@ def velocity_gradient(
     Row ``a`` is velocity component ``a``, column ``b`` the derivative direction ``b``, so
     ``v(x_i + dx) ~ v_i + (grad v)_i @ dx``. ``weight [N]`` (default 1) selects senders: the
     solver passes the fluid mask, so that the gradient is taken over fluid neighbours only.
-    With ``csr`` (the step's :class:`PairCSR`, or an object with the per-axis gradient
-    it is ``d`` sparse products of ``d + 1`` columns:
+    With ``csr`` (the step's :class:`PairCSR`) it is ``d`` sparse products of ``d + 1``
+    columns, with ``G_b`` the matrix of ``gradW_ij[b]``:
     ``sum_j G_b[i, j] (m w v_a)_j - v_i[a] sum_j G_b[i, j] (m w)_j``.
     """
     mw = mass if weight is None else mass * weight
