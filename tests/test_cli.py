@@ -39,6 +39,27 @@ def test_run_writes_valid_files(tmp_path, capsys):
     assert float(traj["spacing"]) == pytest.approx(0.1)
 
 
+def test_unconverged_solves_are_counted_and_reported(tmp_path, capsys):
+    """A tolerance no solve can reach within max_iter: every step says converged false, the
+    summary counts the steps, and the run ends with a note naming the settings to change."""
+    out = tmp_path / "run"
+    rc = main(["run", "dam_break_2d", "--spacing", "0.1", "--t-end", "0.03", "--dt", "0.01", "--source", "DI",
+               "--set", "solver.tol_di=1e-12", "--set", "solver.max_iter=3", "--out", str(out), "--quiet",
+               "--no-tensorboard"])
+    assert rc == 0
+    lines = [json.loads(x) for x in (out / "stats.jsonl").read_text().splitlines()]
+    assert all(x["converged"] == {"DI": False} and x["iterations"]["DI"] == 3 for x in lines)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["unconverged_steps"] == {"DI": len(lines)} == {"DI": 3}
+    err = capsys.readouterr().err
+    assert "the DI solve stopped at max_iter (3)" in err and "on 3 of 3 steps" in err and "solver.tol_di" in err
+    # a run whose solves converge says nothing of the kind
+    rc = main(["run", "dam_break_2d", "--spacing", "0.1", "--t-end", "0.03", "--dt", "0.01", "--source", "DI",
+               "--out", str(tmp_path / "ok"), "--quiet", "--no-tensorboard"])
+    summary = json.loads((tmp_path / "ok" / "summary.json").read_text())
+    assert rc == 0 and summary["unconverged_steps"] == {"DI": 0} and "max_iter" not in capsys.readouterr().err
+
+
 def test_run_that_fails_keeps_its_output(tmp_path, capsys):
     """A blow-up stops the run with a clear message; stats, summary and frames so far are kept."""
     out = tmp_path / "run"

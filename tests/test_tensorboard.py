@@ -30,7 +30,7 @@ def test_logged_scalars_equal_step_infos(tmp_path):
     acc = read_events(tmp_path)
     tags = acc.Tags()["scalars"]
     for tag in ("scene0/iterations/VD", "scene0/iterations/PS", "scene0/residual/VD", "scene0/residual/PS",
-                "scene0/density/error_mean", "scene0/density/error_max", "scene0/volume_ratio", "scene0/ekin",
+                "scene0/converged/VD", "scene0/converged/PS", "scene0/density/error_mean", "scene0/density/error_max", "scene0/volume_ratio", "scene0/ekin",
                 "scene0/vmax", "scene0/cfl", "scene0/dt", "scene0/neighbors/mean", "scene0/neighbors/max",
                 "scene0/ms/neighbors", "scene0/ms/forces", "scene0/ms/solve_VD", "scene0/ms/solve_PS",
                 "scene0/ms/pressure", "scene0/ms/integrate", "scene0/ms/total", "summary/iterations_per_step"):
@@ -39,6 +39,7 @@ def test_logged_scalars_equal_step_infos(tmp_path):
         s = info.step
         assert scalar_map(acc, "scene0/iterations/VD")[s] == info.iterations["VD"][0]
         assert scalar_map(acc, "scene0/residual/PS")[s] == pytest.approx(info.residual["PS"][0], rel=1e-6)
+        assert scalar_map(acc, "scene0/converged/VD")[s] == float(info.converged["VD"][0])
         assert scalar_map(acc, "scene0/volume_ratio")[s] == pytest.approx(info.volume_ratio[0], rel=1e-6)
         assert scalar_map(acc, "scene0/vmax")[s] == pytest.approx(info.vmax[0], rel=1e-6)
         assert scalar_map(acc, "scene0/density/error_max")[s] == pytest.approx(info.density_max[0] - 1, rel=1e-5, abs=1e-9)

@@ -155,6 +155,13 @@ def main(argv=None) -> int:
           f"({summary['ms_per_step'].get('total', 0):.1f} ms/step, iterations/step "
           f"{', '.join(f'{k} {v:.2f}' for k, v in summary['iterations_mean'].items())}); "
           f"wrote {files} to {os.path.abspath(args.out)}")
+    for name, n in summary["unconverged_steps"].items():
+        if n:
+            tol = f"solver.tol_{name.lower()}"
+            print(f"note: the {name} solve stopped at max_iter ({summary['solver']['max_iter']}) before its "
+                  f"tolerance ({tol}={summary['solver'][f'tol_{name.lower()}']:g}) on {n} of {summary['steps']} "
+                  f"steps; raise solver.max_iter, loosen {tol}, or take a smaller step (docs/solver.md)",
+                  file=sys.stderr)
     if tensorboard:
         print(f"view: tensorboard --logdir {os.path.abspath(tensorboard['log_dir'])}")
     return 0

@@ -122,6 +122,7 @@ def run_to_directory(
     next_frame = 0.0
     bar = Progress(t_end, enabled=progress)
     totals = {name: 0 for name in sim.source.solves}
+    unconverged = {name: 0 for name in sim.source.solves}  # steps that ended at max_iter
     ms_sum = {}
     steps = 0
     status, error = "finished", None
@@ -142,6 +143,7 @@ def run_to_directory(
                 stats.flush()
                 for name, its in line["iterations"].items():
                     totals[name] += its
+                    unconverged[name] += not line["converged"][name]
                 for name, v in info.ms.items():
                     ms_sum[name] = ms_sum.get(name, 0.0) + v
                 if frames and sim.t >= next_frame - 1e-9 * frame_dt:
@@ -180,6 +182,7 @@ def run_to_directory(
                 ms_per_pressure_solve=ms_sum.get("pressure", 0.0) / max(steps * len(totals), 1),
                 iterations_total=totals,
                 iterations_mean={k: v / max(steps, 1) for k, v in totals.items()},
+                unconverged_steps=unconverged,
                 volume_ratio_final=last.volume_ratio[0] if last else None,
                 density_error_avg_final=last.density_error_avg[0] if last else None,
                 device=str(sim.device),

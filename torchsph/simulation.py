@@ -92,6 +92,7 @@ class StepInfo:
     neighbors_mean: List[float] = field(default_factory=list)  # neighbours per fluid particle (self excluded)
     neighbors_max: List[int] = field(default_factory=list)
     ms: Dict[str, float] = field(default_factory=dict)  # wall time per phase, per solve ("solve_VD") and total
+    converged: Dict[str, List[bool]] = field(default_factory=dict)  # per solve: tolerance reached (not max_iter)
     history: Optional[Dict[str, List[List[float]]]] = None  # residual per iteration, if recorded
     spacing: float = 0.0  # particle spacing h, for the CFL number vmax dt / h
 
@@ -100,6 +101,7 @@ class StepInfo:
         out = dict(step=self.step, t=self.t, dt=self.dt)
         out["iterations"] = {name: v[k] for name, v in self.iterations.items()}
         out["residual"] = {name: v[k] for name, v in self.residual.items()}
+        out["converged"] = {name: v[k] for name, v in self.converged.items()}
         for name in ("density_error_avg", "density_max", "volume_ratio", "ekin", "vmax", "num_fluid",
                      "neighbors_mean", "neighbors_max"):
             out[name] = getattr(self, name)[k]
@@ -447,6 +449,7 @@ class Simulation:
             dt=dt,
             iterations={k: v.iterations.tolist() for k, v in infos.items()},
             residual={k: v.residual.tolist() for k, v in infos.items()},
+            converged={k: v.converged.tolist() for k, v in infos.items()},
             density_error_avg=err.tolist(),
             density_max=dmax.tolist(),
             volume_ratio=vol.tolist(),

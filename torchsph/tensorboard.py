@@ -8,7 +8,8 @@
 
 Tags, one group per scene of a batch (``scene0/``, ``scene1/``, ...):
 
-* ``sceneK/iterations/<solve>``, ``sceneK/residual/<solve>`` (solve: DI, or VD and PS)
+* ``sceneK/iterations/<solve>``, ``sceneK/residual/<solve>`` (solve: DI, or VD and PS),
+  ``sceneK/converged/<solve>`` (1: tolerance reached, 0: stopped at ``max_iter``)
 * ``sceneK/density/error_mean``, ``sceneK/density/error_max`` (max rho/rho0 - 1),
   ``sceneK/volume_ratio``, ``sceneK/ekin``, ``sceneK/vmax``, ``sceneK/cfl``, ``sceneK/dt``,
   ``sceneK/neighbors/mean``, ``sceneK/neighbors/max``
@@ -185,6 +186,8 @@ class TensorBoardLogger:
                     values[f"{g}/iterations/{name}"] = v[k]
                 for name, v in info.residual.items():
                     values[f"{g}/residual/{name}"] = v[k]
+                for name, v in info.converged.items():
+                    values[f"{g}/converged/{name}"] = float(v[k])
                 values[f"{g}/density/error_mean"] = info.density_error_avg[k]
                 values[f"{g}/density/error_max"] = info.density_max[k] - 1.0
                 values[f"{g}/volume_ratio"] = info.volume_ratio[k]
