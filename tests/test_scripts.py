@@ -27,6 +27,14 @@ def test_bench_neighbors_tiny(tmp_path):
     assert by[("cell_list_compiled", 1000)]["pairs"] == by[("brute_force", 1000)]["pairs"]
 
 
+def test_check_device_on_the_cpu():
+    """The prepared device check, run on the CPU: the pure-torch search (what CUDA runs) against
+    the compiled one, operators and short simulations; small timings."""
+    out = run_script("check_device.py", "--device", "cpu", "--small")
+    assert "0 check(s) failed" in out.stdout and out.stdout.count("ok   ") >= 18
+    assert "time corner dam" in out.stdout
+
+
 def test_bench_solver_tiny(tmp_path):
     path = tmp_path / "solver.json"
     out = run_script("bench_solver.py", "--spacing", "0.3", "--steps", "1", "--warmup", "1", "--dts", "0.004",
