@@ -1,13 +1,14 @@
 import os
 import shlex
 import shutil
+import warnings
 
 import pytest
 import torch
 from conftest import jittered_lattice, pair_set
 
 from torchsph import BACKENDS, Domain, find_neighbors, torch_cluster_available
-from torchsph import _native
+from torchsph import _native, neighbors
 from torchsph.neighbors import _cell_list, _cell_list_compiled, compiled_available
 
 FAST = [b for b in BACKENDS if b != "brute_force"]
@@ -245,6 +246,14 @@ def test_compiler_failure_is_reported(monkeypatch, tmp_path):
     assert _native.load() is None
     assert "false failed" in _native.error()
     assert not list(tmp_path.iterdir())  # no half-written library left behind
+    # the automatic choice falls back to the pure-torch search and says why, once
+    monkeypatch.setattr(neighbors, "_WARNED", [])
+    pos = jittered_lattice(5, 2, spacing=0.1, jitter=0.3)
+    with pytest.warns(UserWarning, match=r"compiled neighbour search is not available \(false failed"):
+        find_neighbors(pos, 0.2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        find_neighbors(pos, 0.2)  # not again
     monkeypatch.setattr(_native, "_tried", False)
 
 

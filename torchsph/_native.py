@@ -80,6 +80,11 @@ def _compile() -> str:
     return path
 
 
+def disabled() -> bool:
+    """Whether ``TORCHSPH_NO_COMPILE`` asks for the pure-torch search."""
+    return os.environ.get("TORCHSPH_NO_COMPILE", "0") not in ("", "0")
+
+
 def load():
     """The compiled library, or ``None`` where it cannot be built (see :func:`error`)."""
     global _lib, _error, _tried
@@ -87,7 +92,7 @@ def load():
         if _tried:
             return _lib
         _tried = True
-        if os.environ.get("TORCHSPH_NO_COMPILE", "0") not in ("", "0"):
+        if disabled():
             _error = "TORCHSPH_NO_COMPILE is set"
             return None
         try:

@@ -20,6 +20,7 @@ import ctypes
 import itertools
 import math
 import os
+import warnings
 from dataclasses import dataclass
 from typing import Dict, Optional
 
@@ -355,6 +356,24 @@ def _cell_list_compiled(pos, radius, batch, domain, receivers=None, *, sub: int 
     return Neighbors(i, j, r_ij, dist, n, radius)
 
 
+_WARNED = []
+
+
+def _warn_fallback_once():
+    """Say once per process why the CPU search runs without its compiled loop (unless that was
+    asked for with TORCHSPH_NO_COMPILE)."""
+    if _WARNED or _native.disabled():
+        return
+    _WARNED.append(True)
+    warnings.warn(
+        f"torchsph: the compiled neighbour search is not available ({_native.error()}); using the "
+        "pure-torch cell list, 3-5x slower on the CPU. Install a C compiler (or set CC), or set "
+        "TORCHSPH_NO_COMPILE=1 to silence this",
+        UserWarning,
+        stacklevel=3,
+    )
+
+
 _POOL: Dict[str, object] = {}
 
 
@@ -532,4 +551,6 @@ def find_neighbors(
         return _empty(n, d, radius, pos)
     if backend == "auto":
         backend = "cell_list_compiled" if pos.device.type == "cpu" and compiled_available() else "cell_list"
+        if pos.device.type == "cpu" and backend == "cell_list":
+            _warn_fallback_once()
     return BACKENDS[backend](pos, radius, batch, domain, receivers)
