@@ -523,13 +523,17 @@ def test_warm_start_factor_per_solve():
     assert (c.warm("DI"), c.warm("VD"), c.warm("PS")) == (0.5, 0.8, 0.5)
     with pytest.raises(ValueError, match=r"warm_vd must lie in \[0, 1\]"):
         SolverConfig(warm_vd=1.5)
+    with pytest.raises(ValueError, match=r"warm_vd_dense must lie in \[0, 1\]"):
+        SolverConfig(warm_vd_dense=-0.1)
     iterations = {}
-    for warm in (0.0, 1.0):
-        sim = Simulation(make_scene("hydrostatic", dim=2, spacing=0.05), source="VD", dt=0.002,
-                         solver={"warm_vd": warm})
+    for label, solver in [("none", {"warm_vd": 0.0}), ("full", {"warm_vd": 1.0}),
+                          ("default", {}), ("dense", {"warm_vd_dense": 1.0})]:
+        sim = Simulation(make_scene("hydrostatic", dim=2, spacing=0.05), source="VD", dt=0.002, solver=solver)
         total = 0
         for k in range(30):
             info = sim.step()
             total += info.iterations["VD"][0] if k >= 10 else 0
-        iterations[warm] = total
-    assert iterations[1.0] < 0.5 * iterations[0.0]
+        iterations[label] = total
+    assert iterations["full"] < 0.5 * iterations["none"]
+    # the full factor on particles at or above rest density: between the default and a full warm start
+    assert iterations["full"] <= iterations["dense"] < iterations["default"]

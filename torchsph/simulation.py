@@ -41,6 +41,10 @@ class SolverConfig:
     warm_di: float = 0.5
     warm_vd: float = 0.5
     warm_ps: float = 0.5
+    # optional: the VD warm-start factor of particles at or above rest density (the others use
+    # warm_vd); 1.0 cut VD+PS iterations 1.5-3x without the splash kicks of a global 1.0 in
+    # the cases of docs/solver.md, "Warm starts"; None: off
+    warm_vd_dense: Optional[float] = None
     residual: str = "mean"  # "mean" or "max" over the fluid of |s_i - (A p)_i| / rho0
     record_history: bool = False  # keep the residual of every iteration (SolveInfo.history)
 
@@ -59,9 +63,9 @@ class SolverConfig:
         return cls(**d)
 
     def __post_init__(self):
-        for name in ("warm_di", "warm_vd", "warm_ps"):
+        for name in ("warm_di", "warm_vd", "warm_ps", "warm_vd_dense"):
             value = getattr(self, name)
-            if not (0.0 <= value <= 1.0):
+            if value is not None and not (0.0 <= value <= 1.0):
                 raise ValueError(f"solver setting {name} must lie in [0, 1], got {value!r}")
 
     def warm(self, solve: str) -> float:
@@ -145,7 +149,13 @@ class StepProblem:
             mean = scene_mean(rhs, sim.state.batch, sim.num_scenes, self.fluid)
             rhs = rhs - torch.where(sim.mean_free[sim.state.batch] & self.fluid, mean[sim.state.batch], torch.zeros_like(rhs))
         prev = sim.warm.get(name)
-        p0 = sim.config.warm(name) * prev if prev is not None else torch.zeros_like(rhs)
+        p0 = torch.zeros_like(rhs)
+        if prev is not None:
+            factor = sim.config.warm(name)
+            if name == "VD" and sim.config.warm_vd_dense is not None:
+                # compressed particles (interior, not splashes) keep more of their pressure
+                factor = torch.where(self.rho >= self.rho0, sim.config.warm_vd_dense, factor)
+            p0 = factor * prev
         p, info = relaxed_jacobi(
             self.op.apply,
             self.op.diag,
