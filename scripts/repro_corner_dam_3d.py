@@ -10,6 +10,7 @@ tolerances (the paper's "0.01" read literally is ``VD+PS@0.01``), and VD for its
     python scripts/repro_corner_dam_3d.py                  # spacing 0.1 (2,744 particles), 2 s
     python scripts/repro_corner_dam_3d.py --fine           # spacing 0.05 (22,000 particles)
     python scripts/repro_corner_dam_3d.py --sources DI,VD+PS,VD+PS@0.01,VD
+    python scripts/repro_corner_dam_3d.py --sources DI,VD+PS@0.01,VD+PS@0.01:dense --residual max --name corner_dam_3d_max_dense
     python scripts/repro_corner_dam_3d.py --t-end 0.02 --spacing 0.3 --out /tmp/x   # smoke test
 """
 
@@ -23,11 +24,16 @@ from torchsph import Simulation, make_scene
 
 
 def parse_variant(name):
-    """``"VD+PS@0.01"`` -> ("VD+PS", {"tol_vd": 0.01})."""
+    """``"VD+PS@0.01"`` -> ("VD+PS", {"tol_vd": 0.01}); a ``":dense"`` suffix adds
+    ``warm_vd_dense = 1.0`` (the full VD warm start on compressed particles, docs/solver.md)."""
+    solver = {}
+    if name.endswith(":dense"):
+        name = name[: -len(":dense")]
+        solver["warm_vd_dense"] = 1.0
     if "@" in name:
-        source, tol = name.split("@", 1)
-        return source, {"tol_vd": float(tol)}
-    return name, None
+        name, tol = name.split("@", 1)
+        solver["tol_vd"] = float(tol)
+    return name, solver or None
 
 
 def main(argv=None):
@@ -102,9 +108,11 @@ def main(argv=None):
         print(f"{name}: {run['steps']} steps, {run['iterations_per_step']:.2f} iterations/step, pressure "
               f"{run['pressure_ms_total'] / 1e3:.1f} s, volume ratio {run['series']['volume_ratio'][-1]:.4f}, "
               f"{run['status']}, {run['wall_s']:.0f} s")
-    if "ratio_pressure_time_DI_over_VDPS" in results:
-        print(f"DI / VD+PS: pressure time {results['ratio_pressure_time_DI_over_VDPS']:.2f}, "
-              f"iterations {results['ratio_iterations_DI_over_VDPS']:.2f} (paper: 1.6)")
+    if "DI" in runs:
+        for name, run in runs.items():
+            if name.startswith("VD+PS"):
+                print(f"DI / {name}: pressure time {runs['DI']['pressure_ms_total'] / run['pressure_ms_total']:.2f}, "
+                      f"iterations {runs['DI']['iterations_total'] / run['iterations_total']:.2f} (paper: 1.6)")
     print(f"raw numbers: {path}")
 
 
