@@ -4,8 +4,9 @@
 A cube of water of 3 m^3 in the corner of a closed 3 x 3 x 3 m box, gravity. Writes the
 iterations per step (VD and PS stacked for VD+PS, and DI), the pressure computation time per
 step, and the totals with the ratio DI / VD+PS (the paper: 1.6, and fewer total iterations for
-VD+PS at every step), as PNG figures and JSON. ``--variants`` adds runs with other VD
-tolerances (the paper's "0.01" read literally is ``VD+PS@0.01``), and VD for its volume loss.
+VD+PS at every step), as PNG figures and JSON. ``--sources`` takes variants with other VD
+tolerances (the paper's "0.01" read literally is ``VD+PS@0.01``), the optional dense-particle
+VD warm start (suffix ``:dense``), and VD for its volume loss.
 
     python scripts/repro_corner_dam_3d.py                  # spacing 0.1 (2,744 particles), 2 s
     python scripts/repro_corner_dam_3d.py --fine           # spacing 0.05 (22,000 particles)

@@ -107,10 +107,11 @@ def test_repro_dam_break_tiny(tmp_path):
 
 
 def test_repro_corner_dam_tiny(tmp_path):
-    run_script("repro_corner_dam_3d.py", "--spacing", "0.3", "--t-end", "0.03", "--sources", "DI,VD+PS,VD+PS@0.01",
-               "--out", str(tmp_path), "--quiet")
+    out = run_script("repro_corner_dam_3d.py", "--spacing", "0.3", "--t-end", "0.03", "--sources",
+                     "DI,VD+PS,VD+PS@0.01,VD+PS@0.01:dense", "--out", str(tmp_path), "--quiet")
     data = json.loads((tmp_path / "corner_dam_3d.json").read_text())
-    assert set(data["runs"]) == {"DI", "VD+PS", "VD+PS@0.01"}
+    assert set(data["runs"]) == {"DI", "VD+PS", "VD+PS@0.01", "VD+PS@0.01:dense"}
+    assert "DI / VD+PS@0.01:dense: pressure time" in out.stdout
     vdps = data["runs"]["VD+PS"]["series"]["iterations"]
     assert set(vdps) == {"VD", "PS"} and len(vdps["VD"]) == data["runs"]["VD+PS"]["steps"]
     assert data["ratio_pressure_time_DI_over_VDPS"] > 0
