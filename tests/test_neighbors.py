@@ -17,7 +17,7 @@ CELL = ["cell_list", "cell_list_compiled"]
 
 def backend_ok(backend, domain=None):
     if backend == "cell_list_compiled" and not compiled_available():
-        if shutil.which(shlex.split(os.environ.get("CC", "cc"))[0]) is None or os.environ.get("TORCHSPH_NO_COMPILE"):
+        if shutil.which(shlex.split(os.environ.get("CC", "cc"))[0]) is None or _native.disabled():
             pytest.skip(f"no C compiler for the compiled cell list: {_native.error()}")
         pytest.fail(f"a C compiler is here but the compiled cell list did not build: {_native.error()}")
     if backend == "torch_cluster":
@@ -350,3 +350,12 @@ def test_bad_receivers():
         find_neighbors(torch.rand(4, 2), 0.1, receivers=torch.ones(3, dtype=torch.bool))
     with pytest.raises(ValueError, match=r"receivers indices must lie in \[0, 4\)"):
         find_neighbors(torch.rand(4, 2), 0.1, receivers=torch.tensor([0, 9]))
+
+
+def test_counts_are_computed_once_per_pair_list():
+    pos = jittered_lattice(6, 2, spacing=0.1, jitter=0.3)
+    nb = find_neighbors(pos, 0.2)
+    c = nb.counts()
+    assert torch.equal(c, torch.bincount(nb.i, minlength=nb.num_nodes)) and nb.counts() is c
+    nb.i = nb.i[: len(nb) // 2]  # a new receiver tensor: counted anew
+    assert torch.equal(nb.counts(), torch.bincount(nb.i, minlength=nb.num_nodes)) and int(nb.counts().sum()) == len(nb)

@@ -59,8 +59,13 @@ class Neighbors:
         return int(self.i.shape[0])
 
     def counts(self) -> torch.Tensor:
-        """Number of neighbours of each particle ``[N]`` (self not included)."""
-        return torch.bincount(self.i, minlength=self.num_nodes)
+        """Number of neighbours of each particle ``[N]`` (self not included); computed once per
+        ``i`` tensor, so the CSR layout and the step statistics share it."""
+        cached = self.__dict__.get("_counts")
+        if cached is None or cached[0] is not self.i:
+            cached = (self.i, torch.bincount(self.i, minlength=self.num_nodes))
+            self.__dict__["_counts"] = cached
+        return cached[1]
 
     def select(self, mask: torch.Tensor) -> "Neighbors":
         """The pairs where ``mask [E]`` is true (order kept)."""

@@ -46,7 +46,7 @@ class PairCSR:
         small = max(n, i.numel()) < 2**31 - 1
         itype = torch.int32 if small and i.device.type == "cpu" else torch.long
         crow = torch.zeros(n + 1, dtype=torch.long, device=i.device)
-        crow[1:] = torch.cumsum(torch.bincount(i, minlength=n), 0)
+        crow[1:] = torch.cumsum(nbrs.counts(), 0)
         self.crow, self.col, self.n = crow.to(itype), j.to(itype), n
         self._axis_src, self._axis = None, None
 

@@ -369,7 +369,7 @@ class Simulation:
     def _neighbor_stats(self, nbrs):
         st = self.state
         b, B = st.batch, self.num_scenes
-        counts = torch.bincount(nbrs.i, minlength=st.num_particles).to(st.pos.dtype)
+        counts = nbrs.counts().to(st.pos.dtype)
         fl = st.fluid.to(st.pos.dtype)
         mean = scatter_sum(counts * fl, b, B) / scatter_sum(fl, b, B).clamp(min=1.0)
         cmax = torch.zeros(B, dtype=st.pos.dtype, device=st.pos.device).scatter_reduce(0, b, counts * fl, "amax")
