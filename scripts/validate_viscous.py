@@ -52,8 +52,8 @@ def _fit_rate(ts, values):
 def tgv(spacings, t_end, quiet):
     out = {}
     for h in spacings:
-        for source in ("DI", "VD+PS"):
-            scene = make_scene("taylor_green_2d", spacing=h)
+        for source, shifting in (("DI", 0.0), ("VD+PS", 0.0), ("DI", 2.0), ("VD+PS", 2.0)):
+            scene = make_scene("taylor_green_2d", spacing=h, shifting=shifting)
             sim = Simulation(scene, source=source)
             e0 = float((sim.state.mass * (sim.state.vel ** 2).sum(1)).sum())
             ser = {"t": [0.0], "ekin": [1.0]}
@@ -62,10 +62,11 @@ def tgv(spacings, t_end, quiet):
                 ser["t"].append(s.t)
                 ser["ekin"].append(float((s.state.mass * (s.state.vel ** 2).sum(1)).sum()) / e0)
 
-            status, wall = _run(sim, t_end, rec, t_end / 20, f"tgv {source} h={h}", quiet)
+            status, wall = _run(sim, t_end, rec, t_end / 20, f"tgv {source} h={h} A={shifting:g}", quiet)
             rate = _fit_rate(ser["t"], ser["ekin"])
             exact = 16 * math.pi**2 / 100.0
-            out[f"{source}@{h}"] = dict(source=source, spacing=h, status=status, wall_s=wall, series=ser,
+            key = f"{source}@{h}" + (f" shifting {shifting:g}" if shifting else "")
+            out[key] = dict(source=source, spacing=h, shifting=shifting, status=status, wall_s=wall, series=ser,
                                         rate=rate, exact_rate=exact, rate_error=rate / exact - 1,
                                         steps=sim.step_count)
     return out
@@ -220,6 +221,14 @@ def main(argv=None):
                              args.quiet)
     if "droplet" in cases:
         res["droplet"] = droplet((0.02,) if q else (0.02, 0.01), 0.05 if q else 1.0, args.quiet)
+    # the cases not run this time keep their last results (a run of one case loses no other)
+    import json
+    import os
+
+    previous = os.path.join(args.out, "validation.json")
+    if not q and os.path.exists(previous):
+        with open(previous) as f:
+            res = {**json.load(f), **res}
     path = _repro.save_json(res, args.out, "validation.json")
     try:
         plots(res, args.out)
@@ -242,7 +251,8 @@ def plots(res, out):
         fig, ax = plt.subplots(figsize=(5, 3.5))
         for key, r in res["tgv"].items():
             ax.semilogy(r["series"]["t"], r["series"]["ekin"], label=key, color=_repro.COLOURS.get(r["source"]),
-                        linestyle="-" if r["spacing"] == min(x["spacing"] for x in res["tgv"].values()) else "--")
+                        linestyle="--" if r.get("shifting") else "-",
+                        linewidth=1.6 if r["spacing"] == min(x["spacing"] for x in res["tgv"].values()) else 0.8)
         t = torch.linspace(0, max(max(r["series"]["t"]) for r in res["tgv"].values()), 50)
         ax.semilogy(t, torch.exp(-16 * math.pi**2 * t / 100), "k:", label="exact")
         ax.set_ylim(1e-2, 1.5)  # a diverged run leaves the plot (the table says when)

@@ -11,7 +11,8 @@ from conftest import jittered_lattice
 from torchsph import FORCES, Domain, ParticleState, Simulation, find_neighbors, get_kernel, make_scene
 from torchsph.boundary import Belt, Rotation, Translation
 from torchsph.context import StepContext
-from torchsph.forces import XSPH, Adhesion, Gravity, LaminarViscosity, ReversePoiseuilleForce, SurfaceTension
+from torchsph.forces import (XSPH, Adhesion, Gravity, LaminarViscosity, ParticleShifting, ReversePoiseuilleForce,
+                             SurfaceTension)
 from torchsph.forces.surface_tension import adhesion_kernel, cohesion_kernel
 from torchsph.pairs import BACKENDS, PairSums
 
@@ -23,6 +24,7 @@ EXAMPLES = {
     "surface_tension": SurfaceTension(0.5),
     "adhesion": Adhesion(0.5),
     "reverse_poiseuille": ReversePoiseuilleForce(1.0, 0.3),
+    "shifting": ParticleShifting(2.0),  # a position correction: correct(ctx, pos, vel)
 }
 
 
@@ -54,8 +56,9 @@ def test_every_registered_force_has_an_example():
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_pair_forces_conserve_momentum_among_fluid_particles(name, backend):
     """sum_i m_i a_i = 0 for the pair forces on a jittered, moving, fluid-only cloud (equal masses)."""
-    if name in ("gravity", "adhesion", "reverse_poiseuille"):
-        pytest.skip("an external force (gravity, reverse_poiseuille) or a fluid-wall force (adhesion)")
+    if name in ("gravity", "adhesion", "reverse_poiseuille", "shifting"):
+        pytest.skip("an external force (gravity, reverse_poiseuille), a fluid-wall force (adhesion) or a "
+                    "position correction (shifting)")
     g = torch.Generator().manual_seed(2)
     pos = jittered_lattice(12, 2, spacing=H, jitter=0.4, seed=3)
     st = ParticleState.create(pos, 1000.0 * H**2, vel=torch.randn(pos.shape, generator=g, dtype=torch.float64))
@@ -274,3 +277,95 @@ def test_a_paddle_rotates_about_its_hinge():
     torch.testing.assert_close(r1, r0, rtol=1e-12, atol=1e-12)
     assert float(p[:, 0].max()) > 0.01  # the top of the flap swung into the tank
     assert torch.isfinite(st.vel).all()
+
+
+# ------------------------------------------------------------------------------ particle shifting
+def _brute_grad_concentration(st, rho, kernel, domain):
+    """sum_j m_j / rho0 gradW_ij by a double loop over all particles (minimum image)."""
+    L = torch.tensor(domain.upper, dtype=torch.float64) - torch.tensor(domain.lower, dtype=torch.float64)
+    out = torch.zeros_like(st.pos)
+    for i in range(st.num_particles):
+        r = st.pos[i] - st.pos
+        r = r - L * torch.round(r / L)
+        d = r.norm(dim=1)
+        near = (d > 0) & (d < kernel.support)
+        out[i] = ((st.mass[near] / 1000.0 * kernel.dW(d[near]) / d[near]).unsqueeze(1) * r[near]).sum(0)
+    return out
+
+
+def test_shifting_is_the_fickian_formula_and_moves_particles_down_the_concentration_gradient():
+    """dr_i = -A h |v_i| dt grad C_i (brute-force oracle) on a jittered periodic block, capped at
+    max_shift spacings; the shift lowers the spread of the particle concentration."""
+    pos = jittered_lattice(12, 2, spacing=H, jitter=0.5, seed=4) + 0.5 * H
+    dom = Domain([0.0, 0.0], [12 * H, 12 * H], periodic=[True, True])
+    st = ParticleState.create(pos, 1000.0 * H**2, vel=torch.full_like(pos, 0.7))
+    ctx = context(st, domain=dom, dt=0.01)
+    shift = ParticleShifting(2.0, max_shift=0.5, surface=0.0, correct_velocity=False)
+    new_pos, new_vel = shift.correct(ctx, st.pos, st.vel)
+    expected = -2.0 * H * (0.7 * math.sqrt(2)) * 0.01 * _brute_grad_concentration(st, ctx.rho, ctx.kernel, dom)
+    assert float(expected.norm(dim=1).max()) < 0.5 * H  # no cap hit
+    torch.testing.assert_close(new_pos - st.pos, expected, rtol=1e-9, atol=1e-14)
+    torch.testing.assert_close(new_vel, st.vel)
+
+    def spread(p):
+        c = context(ParticleState.create(dom.wrap(p), 1000.0 * H**2), domain=dom)
+        return float(c.rho.std())
+
+    assert spread(new_pos) < 0.8 * spread(st.pos)
+    capped, _ = ParticleShifting(2.0, max_shift=0.01, surface=0.0).correct(ctx, st.pos, st.vel)
+    assert float((capped - st.pos).norm(dim=1).max()) <= 0.01 * H * (1 + 1e-12)
+
+
+def test_shifting_leaves_a_lattice_alone_and_carries_a_linear_velocity_field():
+    st, dom = periodic_block(12, vel=lambda p: torch.stack([torch.full_like(p[:, 0], 1.0), 0 * p[:, 0]], 1))
+    ctx = context(st, domain=dom, dt=0.01)
+    pos, vel = ParticleShifting(2.0).correct(ctx, st.pos, st.vel)
+    torch.testing.assert_close(pos, st.pos, rtol=0, atol=1e-15)  # grad C = 0 on a lattice
+    # a linear field v = (0.3 y, 0) on a jittered cloud away from its edge: v(x + dr) to the SPH
+    # gradient's accuracy on the cloud
+    pos0 = jittered_lattice(16, 2, spacing=H, jitter=0.3, seed=5)
+    st = ParticleState.create(pos0, 1000.0 * H**2, vel=torch.stack([0.3 * pos0[:, 1], 0 * pos0[:, 0]], 1))
+    ctx = context(st, dt=0.01)
+    pos, vel = ParticleShifting(2.0, surface=0.0).correct(ctx, st.pos, st.vel)
+    inner = ((pos0 > 3 * H) & (pos0 < 12 * H)).all(1)
+    moved = (pos - pos0)[inner]
+    assert float(moved.norm(dim=1).max()) > 1e-5 * H
+    exact = 0.3 * pos[inner, 1]
+    err = (vel[inner, 0] - exact).abs() / (0.3 * moved[:, 1].abs()).clamp_min(1e-30)
+    assert float(err.median()) < 0.1  # the velocity moved with the particle (uncorrected: 1)
+
+
+def test_shifting_moves_free_surface_particles_only_along_the_surface():
+    """A block with a free top: particles below the surface threshold keep their height."""
+    pos = jittered_lattice(10, 2, spacing=H, jitter=0.3, seed=6)
+    st = ParticleState.create(pos, 1000.0 * H**2, vel=torch.full_like(pos, 1.0))
+    ctx = context(st, dt=0.01)
+    surface = ctx.rho / 1000.0 < 0.9
+    assert 10 < int(surface.sum()) < st.num_particles // 2
+    free, _ = ParticleShifting(2.0, max_shift=0.5, correct_velocity=False).correct(ctx, st.pos, st.vel)
+    grad_c = ctx.sums.C
+    normal = grad_c / grad_c.norm(dim=1, keepdim=True)
+    along = ((free - st.pos) * normal).sum(1)
+    assert float(along[surface].abs().max()) < 1e-14
+    none, _ = ParticleShifting(2.0, max_shift=0.5, surface=0.0, correct_velocity=False).correct(ctx, st.pos, st.vel)
+    assert float(((none - st.pos) * normal).sum(1)[surface].abs().max()) > 1e-6 * H  # without: it moves out
+
+
+def test_shifting_in_a_simulation_only_moves_the_scene_that_asks_for_it():
+    a = make_scene("taylor_green_2d", spacing=0.1)
+    b = make_scene("taylor_green_2d", spacing=0.1)
+    a.forces = list(a.forces) + [ParticleShifting(2.0, surface=0.0)]
+    together = Simulation([a, b], source="DI")
+    alone = [Simulation(s, source="DI") for s in (a, b)]
+    for _ in range(4):
+        together.step()
+        for s in alone:
+            s.step()
+    parts = together.state.split()
+    for part, sim in zip(parts, alone):
+        torch.testing.assert_close(part.pos, sim.state.pos, rtol=1e-10, atol=1e-12)
+    assert not torch.allclose(parts[0].pos, parts[1].pos, atol=1e-9)  # the shifting made a difference
+    with pytest.raises(ValueError, match="coefficient"):
+        ParticleShifting(0.0)
+    with pytest.raises(ValueError, match="max_shift"):
+        ParticleShifting(2.0, max_shift=2.0)

@@ -3,6 +3,7 @@ import json
 import os
 
 import numpy as np
+import torch
 import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -141,3 +142,19 @@ def test_render_draws_particles_where_they_are():
     pos3 = np.array([[0.5, 0.5, 0.2], [0.5, 0.5, 0.8]])
     img3 = render_particles(pos3, np.array([0.0, 1.0]), lower=[0, 0, 0], upper=[1, 1, 1], spacing=0.1, vmax=1.0, width=51)
     assert tuple(img3[25, 25]) == tuple(colormap(np.array(1.0)))
+
+
+def test_particles_that_leave_are_counted_in_stats_summary_and_tensorboard(tmp_path):
+    """A fluid particle removed at the domain's edge is counted everywhere a run reports to."""
+    from torchsph.runner import run_to_directory
+
+    scene = make_scene("dam_break_2d", spacing=0.1, remove_outside=True)
+    sim = Simulation(scene, source="DI", dt=0.002)
+    sim.state.pos[0] = torch.tensor([-5.0, 0.5], dtype=torch.float64)  # far beyond the left wall
+    summary = run_to_directory(sim, 0.01, str(tmp_path / "run"), progress=False,
+                               tensorboard={"log_dir": str(tmp_path / "tb")})
+    assert summary["particles_lost"] == 1 and summary["num_fluid_final"] == scene.num_fluid - 1
+    lines = [json.loads(x) for x in (tmp_path / "run" / "stats.jsonl").read_text().splitlines()]
+    assert lines and all(line["num_fluid"] == scene.num_fluid - 1 for line in lines)
+    lost = scalar_map(read_events(tmp_path / "tb"), "scene0/particles_lost")
+    assert set(lost.values()) == {1.0} and len(lost) == summary["steps"]

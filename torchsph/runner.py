@@ -107,6 +107,7 @@ def run_to_directory(
             steps=steps,
             num_fluid=scene.num_fluid,
             num_fluid_final=int(sim.state.fluid.sum()),
+            particles_lost=scene.num_fluid - int(sim.state.fluid.sum()),
             num_boundary=scene.num_boundary,
             spacing=scene.spacing,
             dt=sim.fixed_dt,

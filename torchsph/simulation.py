@@ -352,7 +352,7 @@ class Simulation:
             problem = PressureProblem(ctx, v_star, self.config, self.buffers.warm, timer, self.record_history)
             update = self.source.advance(problem)
         with timer("integrate"):
-            self._integrate(update, rho, dt, nbrs)
+            self._integrate(update, rho, dt, nbrs, ctx)
             self.t += dt
             self.step_count += 1
             self._handle_exits()
@@ -452,20 +452,33 @@ class Simulation:
     def _nonpressure(self, ctx: StepContext) -> torch.Tensor:
         st = self.state
         acc = torch.zeros_like(st.pos)
-        first = self.scenes[0].forces
-        if all(s.forces == first for s in self.scenes):
-            for force in first:
-                acc = acc + force.acceleration(ctx)
-        else:
-            for k, scene in enumerate(self.scenes):
-                rows = st.batch == k
-                for force in scene.forces:
-                    acc = acc + force.acceleration(ctx) * rows.to(acc.dtype).unsqueeze(1)
+        for force, rows in self._per_scene("acceleration"):
+            a = force.acceleration(ctx)
+            acc = acc + (a if rows is None else a * rows.to(acc.dtype).unsqueeze(1))
         return acc * st.fluid.to(acc.dtype).unsqueeze(1)
 
-    def _integrate(self, update, rho, dt: float, nbrs) -> None:
-        """``x(t+dt) = x(t) + dt v_adv (+ shift)`` and ``v(t+dt)`` on fluid rows; moving walls
-        advance; then the wall constraint (:func:`torchsph.boundary.keep_out_of_walls`) against
+    def _per_scene(self, method: str):
+        """``(force, rows)`` for the scenes' forces that have ``method``; ``rows`` is None when
+        every scene of the batch has the same forces, else the ``[N]`` mask of the force's scene."""
+        first = self.scenes[0].forces
+        if all(s.forces == first for s in self.scenes):
+            return [(f, None) for f in first if callable(getattr(f, method, None))]
+        batch = self.state.batch
+        return [(f, batch == k) for k, s in enumerate(self.scenes) for f in s.forces if callable(getattr(f, method, None))]
+
+    def _correct(self, ctx: StepContext) -> None:
+        """The scenes' position corrections (e.g. particle shifting) at the step's end."""
+        for force, rows in self._per_scene("correct"):
+            st = self.state
+            pos, vel = force.correct(ctx, st.pos, st.vel)
+            if rows is not None:
+                keep = rows.unsqueeze(1)
+                pos, vel = torch.where(keep, pos, st.pos), torch.where(keep, vel, st.vel)
+            self.state = st.replace(pos=pos, vel=vel)
+
+    def _integrate(self, update, rho, dt: float, nbrs, ctx: StepContext) -> None:
+        """``x(t+dt) = x(t) + dt v_adv (+ shift)`` and ``v(t+dt)`` on fluid rows; the scenes'
+        position corrections (particle shifting); moving walls advance; then the wall constraint (:func:`torchsph.boundary.keep_out_of_walls`) against
         the walls where they now are; positions wrap on periodic axes."""
         st = self.state
         fluid_col = st.fluid.to(st.pos.dtype).unsqueeze(1)
@@ -474,6 +487,7 @@ class Simulation:
             pos = pos + update.shift
         vel = update.vel * fluid_col + st.vel * (1 - fluid_col)
         self.state = st.replace(pos=pos, vel=vel, rho=rho, p=update.p * st.fluid.to(rho.dtype))
+        self._correct(ctx)
         if self._motions:
             self._move_walls(dt, positions=True)
         st = self.state

@@ -2,7 +2,9 @@
 
 A force is an object with ``acceleration(ctx) -> [N, d]`` for the step's
 :class:`~torchsph.context.StepContext` (state, pairs, pair sums, kernel, densities, dt); only
-fluid rows are used. A scene lists the forces it uses; an empty list is valid and costs
+fluid rows are used. A position correction (particle shifting) has instead
+``correct(ctx, pos, vel) -> (pos, vel)``, applied to the positions and velocities at the step's
+end. A scene lists the forces it uses; an empty list is valid and costs
 nothing. New forces register with :func:`register_force` and are then available by name in
 scene definitions and tested through the registry.
 """
@@ -23,6 +25,7 @@ def make_force(name: str, **params):
 from .gravity import Gravity, ReversePoiseuilleForce, gravity  # noqa: E402  (each module registers its forces)
 from .surface_tension import Adhesion, SurfaceTension  # noqa: E402
 from .viscosity import XSPH, LaminarViscosity  # noqa: E402
+from .shifting import ParticleShifting  # noqa: E402
 
-__all__ = ["Adhesion", "FORCES", "Gravity", "LaminarViscosity", "ReversePoiseuilleForce", "SurfaceTension", "XSPH", "gravity", "make_force",
+__all__ = ["Adhesion", "FORCES", "Gravity", "LaminarViscosity", "ParticleShifting", "ReversePoiseuilleForce", "SurfaceTension", "XSPH", "gravity", "make_force",
            "register_force"]

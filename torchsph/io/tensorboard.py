@@ -206,6 +206,7 @@ class TensorBoardLogger(Observer):
                 values[f"{g}/dt"] = info.dt
                 values[f"{g}/retries"] = info.retries
                 values[f"{g}/wall_corrections"] = info.wall_corrections
+                values[f"{g}/particles_lost"] = sim.scenes[k].num_fluid - info.num_fluid[k]
                 values[f"{g}/neighbors/mean"] = info.neighbors_mean[k]
                 values[f"{g}/neighbors/max"] = info.neighbors_max[k]
                 for phase, ms in info.ms.items():
