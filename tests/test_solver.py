@@ -640,3 +640,29 @@ def test_every_retry_starts_from_the_step_s_own_warm_start():
     for warm in seen:
         assert all(torch.equal(warm[k], before[k]) for k in before)
     assert all(torch.equal(sim.warm[k], before[k]) for k in before)  # rolled back
+
+
+def test_the_wall_constraint_holds_a_particle_moved_far_at_an_angle():
+    """A particle next to the floor, moved in one step far through it at an angle (as an
+    unconverged shift can), ends on the fluid side of every wall particle it neighboured."""
+    from torchsph import Domain, ParticleState
+    from torchsph.boundary import keep_out_of_walls
+    from torchsph.scenes.geometry import box_walls
+
+    h = 0.05
+    walls = box_walls([0.0, 0.0], [1.0, 1.0], h)
+    fluid = torch.tensor([[0.5 + 0.3 * h, 1.1 * h]], dtype=torch.float64)
+    st = ParticleState.create(torch.cat([fluid, walls]), 1.0, kind=torch.cat(
+        [torch.zeros(1, dtype=torch.int8), torch.ones(len(walls), dtype=torch.int8)]))
+    dom = Domain([-0.5, -0.5], [1.5, 1.5])
+    nb = find_neighbors(st.pos, 2 * h, domain=dom, receivers=st.fluid)
+    moved = st.pos.clone()
+    moved[0] = torch.tensor([0.5 + 1.7 * h, -1.5 * h], dtype=torch.float64)  # 2.8 h down, 1.4 h across
+    pos, vel, n = keep_out_of_walls(moved, -torch.ones_like(moved), nb, st.boundary, dom, 0.5 * h)
+    nbr_walls = nb.j[nb.i == 0]
+    u = st.pos[0] - st.pos[nbr_walls]
+    u = u / u.norm(dim=1, keepdim=True)
+    assert float(((pos[0] - pos[nbr_walls]) * u).sum(1).min()) >= 0.5 * h * (1 - 1e-9)
+    assert float(pos[0, 1]) > 0 and n == 1
+    single, _, _ = keep_out_of_walls(moved, -torch.ones_like(moved), nb, st.boundary, dom, 0.5 * h, passes=1)
+    assert float(((single[0] - st.pos[nbr_walls]) * u).sum(1).min()) < 0.49 * h  # one pass is not enough here

@@ -162,39 +162,45 @@ class Rotation(WallMotion):
 # ----------------------------------------------------------------------- wall constraint
 
 
-def keep_out_of_walls(pos: torch.Tensor, vel: torch.Tensor, nbrs, wall: torch.Tensor, domain, min_distance: float):
+def keep_out_of_walls(pos: torch.Tensor, vel: torch.Tensor, nbrs, wall: torch.Tensor, domain, min_distance: float,
+                      passes: int = 4):
     """A fluid particle may not come closer than ``min_distance`` to a wall particle along the
     direction it had from it at the start of the step (so a particle that would cross a one-layer
     wall between two of its particles is stopped at the wall): its position is moved back to
     that distance along the pair direction and its velocity loses the part towards the wall
-    (relative to the wall particle's velocity). Pairs are the step's (fluid receivers). For each
-    particle the deepest violation is corrected; at rest (the fluid ``1.1 h`` from the walls)
-    nothing changes. ``pos``: the positions after the step (walls where they have moved to).
-    Returns ``(pos, vel, number of particles corrected)``."""
+    (relative to the wall particle's velocity). Pairs are the step's (fluid receivers). Each pass
+    corrects the deepest violation of every particle; a particle moved far in one step (through a
+    corner, or along a pair direction at an angle to the wall) can violate another pair after
+    that, so up to ``passes`` passes run, until none is left. At rest (the fluid ``1.1 h`` from
+    the walls) nothing changes. ``pos``: the positions after the step (walls where they have
+    moved to). Returns ``(pos, vel, number of particles corrected)``."""
     e = wall[nbrs.j].nonzero().squeeze(1)  # fluid-wall pairs
     if e.numel() == 0:
         return pos, vel, 0
-    i, b = nbrs.i[e], nbrs.j[e]
-    u = nbrs.r_ij[e] / nbrs.distance[e].clamp(min=1e-12 * min_distance).unsqueeze(1)  # wall -> fluid at x(t)
-    new = domain.displacement(pos[i], pos[b]) if domain.any_periodic else pos[i] - pos[b]
-    depth = min_distance - (new * u).sum(1)  # > 0: too close, or through
-    bad = depth > 0
-    if not bool(bad.any()):
-        return pos, vel, 0
-    i, b, u, depth = i[bad], b[bad], u[bad], depth[bad]
-    # the deepest violation per particle
-    worst = torch.full((pos.shape[0],), -1.0, dtype=depth.dtype, device=depth.device)
-    worst = worst.scatter_reduce(0, i, depth, "amax")
-    pick = depth >= worst[i]
-    sel = pick.nonzero().squeeze(1)
-    # one pair per particle (the first of equals)
-    order = torch.argsort(i[sel] * (sel.numel() + 1) + torch.arange(sel.numel(), device=sel.device))
-    sel = sel[order]
-    keep = torch.ones_like(sel, dtype=torch.bool)
-    keep[1:] = i[sel][1:] != i[sel][:-1]
-    sel = sel[keep]
-    i, b, u, depth = i[sel], b[sel], u[sel], depth[sel]
-    pos = pos.index_add(0, i, depth.unsqueeze(1) * u)
-    rel = ((vel[i] - vel[b]) * u).sum(1)
-    vel = vel.index_add(0, i, (-rel.clamp(max=0.0)).unsqueeze(1) * u)
-    return pos, vel, int(i.numel())
+    i_all, b_all = nbrs.i[e], nbrs.j[e]
+    u_all = nbrs.r_ij[e] / nbrs.distance[e].clamp(min=1e-12 * min_distance).unsqueeze(1)  # wall -> fluid at x(t)
+    corrected = torch.zeros(pos.shape[0], dtype=torch.bool, device=pos.device)
+    for _ in range(passes):
+        new = domain.displacement(pos[i_all], pos[b_all]) if domain.any_periodic else pos[i_all] - pos[b_all]
+        depth = min_distance - (new * u_all).sum(1)  # > 0: too close, or through
+        bad = depth > 1e-12 * min_distance
+        if not bool(bad.any()):
+            break
+        i, b, u, depth = i_all[bad], b_all[bad], u_all[bad], depth[bad]
+        # the deepest violation per particle
+        worst = torch.full((pos.shape[0],), -1.0, dtype=depth.dtype, device=depth.device)
+        worst = worst.scatter_reduce(0, i, depth, "amax")
+        pick = depth >= worst[i]
+        sel = pick.nonzero().squeeze(1)
+        # one pair per particle (the first of equals)
+        order = torch.argsort(i[sel] * (sel.numel() + 1) + torch.arange(sel.numel(), device=sel.device))
+        sel = sel[order]
+        keep = torch.ones_like(sel, dtype=torch.bool)
+        keep[1:] = i[sel][1:] != i[sel][:-1]
+        sel = sel[keep]
+        i, b, u, depth = i[sel], b[sel], u[sel], depth[sel]
+        pos = pos.index_add(0, i, depth.unsqueeze(1) * u)
+        rel = ((vel[i] - vel[b]) * u).sum(1)
+        vel = vel.index_add(0, i, (-rel.clamp(max=0.0)).unsqueeze(1) * u)
+        corrected[i] = True
+    return pos, vel, int(corrected.sum())

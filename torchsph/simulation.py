@@ -75,7 +75,10 @@ class Simulation:
         wall_distance: the closest a fluid particle may come to a wall particle, in spacings
             (0: no constraint; :func:`torchsph.boundary.keep_out_of_walls`); at rest the fluid
             sits 1.1 spacings away, so it acts only where a particle would squeeze into or
-            through a wall.
+            through a wall. The default 0.75 closes the gaps of a one-layer wall: the midpoint
+            of two wall particles lies 0.5 spacings from each (0.71 at the centre of a square
+            of them in 3D), so at 0.5 a particle could slip through between them
+            (``scripts/hard_cases.py``, the dam break at CFL 1.5).
         max_retries: how often a diverging step is rolled back and retried at half the step
             (0: never; see :meth:`step`).
         speed_limit: the fluid speed (m/s) above which a step counts as diverged; default per
@@ -99,7 +102,7 @@ class Simulation:
         on_exit: Optional[str] = None,
         max_retries: int = 4,
         speed_limit: Optional[float] = None,
-        wall_distance: float = 0.5,
+        wall_distance: float = 0.75,
     ):
         if isinstance(scenes, (Scene, str)):
             scenes = [scenes]
