@@ -157,3 +157,28 @@ def test_validate_viscous_quick(tmp_path):
     assert all(e < 0.05 for r in data["poiseuille"].values() for e in r["l1_rel"])
     # the viscous shear wave decays with an effective viscosity within 10 % of nu
     assert all(abs(r["nu_eff"] / r["nu"] - 1) < 0.1 for r in data["shear"].values())
+
+
+def test_hard_cases_quick(tmp_path):
+    """The coarse hard-case suite: every case with every source term, and no fluid particle lost
+    or NaN anywhere; a run that cannot go on ends as a reported divergence, not a traceback. The
+    largest stable CFL of the ladder is a regression guard (DI 1.0 and VD+PS 0.6 when recorded)."""
+    out = run_script("hard_cases.py", "--quick", "--quiet", "--out", str(tmp_path), timeout=900)
+    assert "| case | source | lost |" in out.stdout
+    data = json.loads((tmp_path / "hard_cases.json").read_text())
+    runs = data["default"]
+    names = {"deep_tank", "impact", "jet", "cfl_0.6", "cfl_1", "cfl_1.5", "waterfall_fine", "corner_splash_3d",
+             "isolated_particle", "thin_sheet", "batch", "slosh_float32"}
+    assert names | {"largest_stable_cfl"} == set(runs)
+    for name in names:
+        assert set(runs[name]) == {"DI", "VD", "VD+PS"}, name
+        for source, rows in runs[name].items():
+            for r in rows:
+                assert r["lost"] == 0 and not r["nan"], (name, source, r)
+                assert r["finished"] or "diverged" in r["status"] or "max_iter" in r["status"] \
+                    or "speed_limit" in r["status"], (name, source, r["status"])
+                if name not in ("cfl_1", "cfl_1.5"):
+                    assert r["finished"], (name, source, r["status"])
+    assert runs["batch"]["DI"][1]["batch_vs_alone"] < 0.1  # the small scene hardly feels the batch
+    cfl = runs["largest_stable_cfl"]
+    assert cfl["DI"] >= 1.0 and cfl["VD+PS"] >= 0.6

@@ -44,6 +44,57 @@ def test_jacobi_matches_direct_solve_per_scene():
     torch.testing.assert_close(info.residual, torch.stack([r[:n].mean(), r[n:].mean()]))
 
 
+def _poisson_1d(n, scenes=2):
+    """-(1D Laplacian) blocks, one per scene, negated as IISPH's a_ii < 0: the smooth error
+    modes converge slowly under Jacobi (spectral radius 1 - O(1/n^2))."""
+    L = torch.diag(torch.full((n,), 2.0, dtype=torch.float64)) - torch.diag(torch.ones(n - 1, dtype=torch.float64), 1) \
+        - torch.diag(torch.ones(n - 1, dtype=torch.float64), -1)
+    return -torch.block_diag(*[L * (1 + k) for k in range(scenes)])
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.999])
+def test_chebyshev_reaches_the_direct_solution_in_fewer_iterations(rho):
+    """The Chebyshev semi-iteration around relaxed Jacobi converges to the same solution as the
+    direct solve, per scene, and in several times fewer iterations on a Poisson problem, with
+    the spectral radius estimated (0) or given."""
+    n = 40
+    A = _poisson_1d(n)
+    g = torch.Generator().manual_seed(1)
+    rhs = torch.randn(2 * n, generator=g, dtype=torch.float64)
+    batch = torch.arange(2).repeat_interleave(n)
+    kw = dict(mask=torch.ones(2 * n, dtype=torch.bool), batch=batch, num_scenes=2)
+    exact = torch.linalg.solve(A, rhs)
+    plain, pi = relaxed_jacobi(lambda x: A @ x, A.diag(), rhs, torch.zeros(2 * n, dtype=torch.float64),
+                               JacobiSettings(tol=1e-8, max_iter=100000), **kw)
+    cheb, ci = relaxed_jacobi(lambda x: A @ x, A.diag(), rhs, torch.zeros(2 * n, dtype=torch.float64),
+                              JacobiSettings(tol=1e-8, max_iter=100000, accel="chebyshev", chebyshev_rho=rho), **kw)
+    assert pi.converged.all() and ci.converged.all()
+    scale = float(exact.abs().max())
+    assert float((cheb - exact).abs().max()) < 1e-4 * scale and float((plain - exact).abs().max()) < 1e-4 * scale
+    # given the spectral radius (here 0.99933) it is optimal; the estimate from the first
+    # iterations sees the fast modes' decay and comes out low, which is slower but safe
+    assert (ci.iterations * (5 if rho else 2.5) < pi.iterations).all(), (ci.iterations, pi.iterations)
+
+
+def test_chebyshev_with_clamping_keeps_rows_non_negative_and_converges():
+    n = 40
+    A = _poisson_1d(n, scenes=1)
+    rhs = torch.linspace(-1.0, 1.0, n, dtype=torch.float64)  # the upper half asks for negative p
+    clamp = torch.ones(n, dtype=torch.bool)
+    kw = dict(mask=torch.ones(n, dtype=torch.bool), batch=torch.zeros(n, dtype=torch.long), num_scenes=1, clamp=clamp)
+    plain, pi = relaxed_jacobi(lambda x: A @ x, A.diag(), rhs, torch.zeros(n, dtype=torch.float64),
+                               JacobiSettings(tol=1e-9, max_iter=100000), **kw)
+    cheb, ci = relaxed_jacobi(lambda x: A @ x, A.diag(), rhs, torch.zeros(n, dtype=torch.float64),
+                              JacobiSettings(tol=1e-9, max_iter=100000, accel="chebyshev"), **kw)
+    assert ci.converged.all() and bool((cheb >= 0).all())
+    torch.testing.assert_close(cheb, plain, atol=1e-5 * float(plain.abs().max()), rtol=0)
+    assert int(ci.iterations[0]) < int(pi.iterations[0])
+    with pytest.raises(ValueError, match="acceleration"):
+        JacobiSettings(tol=1e-3, accel="multigrid")
+    with pytest.raises(ValueError, match="chebyshev_rho"):
+        SolverConfig(accel="chebyshev", chebyshev_rho=1.0)
+
+
 def test_jacobi_min_max_iterations_and_frozen_scenes():
     A = -torch.eye(6, dtype=torch.float64) * 2
     rhs = torch.ones(6, dtype=torch.float64)

@@ -46,6 +46,10 @@ class SolverConfig:
     # the cases of docs/solver.md, "Warm starts"; None: off
     warm_vd_dense: Optional[float] = None
     residual: str = "mean"  # "mean" or "max" over the fluid of |s_i - (A p)_i| / rho0
+    # "jacobi" (the paper's relaxed Jacobi) or "chebyshev" (the Chebyshev semi-iteration around
+    # it, pressure/jacobi.py), with the spectral radius chebyshev_rho (0: estimated per scene)
+    accel: str = "jacobi"
+    chebyshev_rho: float = 0.0
     record_history: bool = False  # keep the residual of every iteration (SolveInfo.history)
 
     @classmethod
@@ -91,7 +95,8 @@ class SolverConfig:
         check_choice("solve", solve, SOLVES)
         key = solve.lower()
         jacobi = JacobiSettings(tol=getattr(self, f"tol_{key}"), omega=self.omega, min_iter=self.min_iter,
-                                max_iter=self.max_iter, norm=self.residual)
+                                max_iter=self.max_iter, norm=self.residual, accel=self.accel,
+                                chebyshev_rho=self.chebyshev_rho)
         return SolveSpec(solve, jacobi, getattr(self, f"warm_{key}"),
                          self.warm_vd_dense if solve == "VD" else None)
 

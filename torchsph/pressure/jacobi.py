@@ -15,6 +15,9 @@ import torch
 
 from ..pairs import scatter_sum
 
+ACCELERATIONS = ("jacobi", "chebyshev")
+RHO_MAX = 0.9995  # the largest estimated spectral radius used (an estimate of 1 would not extrapolate safely)
+
 
 @dataclass(frozen=True)
 class JacobiSettings:
@@ -25,10 +28,26 @@ class JacobiSettings:
     min_iter: int = 2  # iterations always run
     max_iter: int = 100  # iterations at most (a scene that hits it is reported unconverged)
     norm: str = "mean"  # "mean" or "max" of |residual| / scale over the scene's rows
+    # "jacobi" (the plain relaxed iteration) or "chebyshev" (the Chebyshev semi-iteration around
+    # it, Golub & Varga 1961, in the form of Wang 2015): after ``chebyshev_delay`` plain
+    # iterations, each update extrapolates from the one before the last with the weights
+    # w = 2 / (2 - rho^2), then w = 4 / (4 - rho^2 w); rho, the spectral radius of the
+    # relaxed Jacobi iteration, is ``chebyshev_rho``, or (0) estimated per scene from the
+    # residual's decay over the delay
+    accel: str = "jacobi"
+    chebyshev_rho: float = 0.0
+    chebyshev_delay: int = 8
 
     def __post_init__(self):
         if self.norm not in ("mean", "max"):
             raise ValueError(f"unknown residual norm {self.norm!r}; valid norms are: 'max', 'mean'")
+        if self.accel not in ACCELERATIONS:
+            raise ValueError(f"unknown solver acceleration {self.accel!r}; valid ones are: "
+                             f"{', '.join(map(repr, ACCELERATIONS))}")
+        if not (0 <= self.chebyshev_rho < 1):
+            raise ValueError(f"chebyshev_rho must lie in [0, 1) (0: estimated), got {self.chebyshev_rho!r}")
+        if not (isinstance(self.chebyshev_delay, int) and 2 <= self.chebyshev_delay <= 1000):
+            raise ValueError(f"chebyshev_delay must be an integer in [2, 1000], got {self.chebyshev_delay!r}")
         if not (self.tol > 0):
             raise ValueError(f"solver tolerance must be > 0, got {self.tol!r}")
         if not (0 < self.omega <= 1):
@@ -89,6 +108,12 @@ def relaxed_jacobi(
     iterations = torch.zeros(num_scenes, dtype=torch.long, device=p.device)
     history = [] if record_history else None
     initial = None
+    chebyshev = settings.accel == "chebyshev"
+    if chebyshev:
+        p_before = p  # the iterate before the last one
+        weight = torch.ones(num_scenes, dtype=p.dtype, device=p.device)
+        rho = torch.full((num_scenes,), settings.chebyshev_rho, dtype=p.dtype, device=p.device)
+        err_delay = None
     while True:
         r = rhs - apply_A(p)
         err_i = torch.where(valid, r.abs(), torch.zeros_like(r))
@@ -108,8 +133,29 @@ def relaxed_jacobi(
             break
         update = active[batch] & valid
         p_new = p + inv * r
+        if chebyshev:
+            p_new, p_before, weight, rho, err_delay = _chebyshev(
+                p_new, p, p_before, weight, rho, err, err_delay, iterations, settings, batch)
         if clamp is not None:
             p_new = torch.where(clamp, p_new.clamp(min=0.0), p_new)
         p = torch.where(update, p_new, p)
         iterations += active.long()
     return p, SolveInfo(iterations, err, err <= settings.tol, history, initial)
+
+
+def _chebyshev(p_hat, p, p_before, weight, rho, err, err_delay, iterations, settings, batch):
+    """One Chebyshev extrapolation of the Jacobi update ``p_hat`` (per scene, tensors only):
+    ``p_next = w (p_hat - p_before) + p_before``. Returns the new iterate and the state."""
+    k, delay = iterations, settings.chebyshev_delay
+    if settings.chebyshev_rho == 0:  # estimate rho per scene from the residual's decay over the delay
+        start = k == delay // 2
+        err_delay = torch.where(start, err, err if err_delay is None else err_delay)
+        ratio = (err / err_delay.clamp_min(1e-300)).clamp(min=0.0, max=1.0) ** (1.0 / max(delay - delay // 2, 1))
+        rho = torch.where(k == delay, ratio.clamp(max=RHO_MAX), rho)
+    on = k >= delay
+    first = k == delay
+    new_weight = torch.where(first, 2.0 / (2.0 - rho * rho), 4.0 / (4.0 - rho * rho * weight))
+    weight = torch.where(on, new_weight, torch.ones_like(weight))
+    w = weight[batch]
+    p_next = torch.where(on[batch], w * (p_hat - p_before) + p_before, p_hat)
+    return p_next, p, weight, rho, err_delay
