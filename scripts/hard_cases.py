@@ -13,7 +13,7 @@ Cases (2D unless named 3D):
   a floor;
 * ``batch``: a dam break and a 3 x 3 block in one batch (the small scene's trajectory is compared
   with its run alone);
-* ``slosh_float32``: a tank shaken at its first sloshing frequency for 30 s, in float32.
+* ``slosh_float32``: a tank shaken near its first sloshing frequency for 30 s, in float32.
 
 Every case runs with exits removed (``on_exit="remove"``), so that a run goes on after a particle
 leaves and the lost ones are counted. Measured per case: particles lost, NaN, the largest speed
@@ -100,19 +100,20 @@ def small_block_scene(h):
 
 
 def slosh_scene(h):
-    """A 1 m tank, 0.3 m of water, shaken along x with amplitude 0.02 m at its first sloshing
-    frequency ``omega_1 = sqrt(g k tanh(k d))``, ``k = pi / L``."""
-    scene = make_scene("hydrostatic", depth=0.3, width=1.0, spacing=h)
+    """A 1 m wide, 1 m high open tank with 0.3 m of water, shaken along x with amplitude 0.02 m
+    at 0.9 times its first sloshing frequency ``omega_1 = sqrt(g k tanh(k d))``, ``k = pi / L``
+    (near resonance, so the waves grow large, but they beat instead of growing for ever; the
+    walls are high enough that the water stays in)."""
+    g = _gap(h)
+    n = int(math.floor((1.0 - 2 * g) / h)) + 1, max(2, round(0.3 / h))
+    scene = _open_box(1.0, 1.0, h, block([g, g], n, h), name="slosh")
     k = math.pi / 1.0
-    omega = math.sqrt(G * k * math.tanh(k * 0.3))
+    omega = 0.9 * math.sqrt(G * k * math.tanh(k * 0.3))
     amp = 0.02
     scene.wall_motions = [(torch.ones(scene.num_boundary, dtype=torch.bool),
                            Translation(lambda t: [amp * omega * math.cos(omega * t), 0.0]))]
-    scene.dt, scene.cfl, scene.dt_max = None, 0.4, 0.25 * h / math.sqrt(G * 0.3)
-    scene.on_exit = "remove"
-    domain = scene.domain
-    scene.domain = Domain([lo - 0.2 for lo in domain.lower[:1]] + [domain.lower[1]],
-                          [hi + 0.2 for hi in domain.upper[:1]] + [domain.upper[1]])
+    lo, hi = scene.domain.lower, scene.domain.upper
+    scene.domain = Domain([lo[0] - 0.1, lo[1]], [hi[0] + 0.1, hi[1]])  # room for the tank's travel
     return scene, omega
 
 
@@ -146,7 +147,7 @@ def cases(quick: bool) -> dict:
                                       small_block_scene(0.05 if q else 0.02)], {}),
                       t_end=0.5 if q else 1.5, what="a dam break and a 3 x 3 block in one batch"),
         "slosh_float32": dict(build=lambda: ([slosh_scene(0.1 if q else 0.04)[0]], {"dtype": torch.float32}),
-                              t_end=1.0 if q else 30.0, driven=True, what="tank shaken at resonance, float32"),
+                              t_end=1.0 if q else 30.0, driven=True, what="tank shaken near resonance, float32"),
     })
     return out
 

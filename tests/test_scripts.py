@@ -182,3 +182,27 @@ def test_hard_cases_quick(tmp_path):
     assert runs["batch"]["DI"][1]["batch_vs_alone"] < 0.1  # the small scene hardly feels the batch
     cfl = runs["largest_stable_cfl"]
     assert cfl["DI"] >= 1.0 and cfl["VD+PS"] >= 0.6
+
+
+def test_speed_vs_error_quick(tmp_path):
+    """One case and a scene of one's own: CSV, figure, JSON, the Pareto front and the
+    recommendation table; the error is the documented one (a finite number per finished run)."""
+    out = run_script("speed_vs_error.py", "--cases", "shear_wave", "--quick", "--quiet", "--sources", "DI,VD+PS",
+                     "--out", str(tmp_path), timeout=600)
+    assert "| case | target | cheapest setting |" in out.stdout and "[1/" in out.stdout
+    import csv
+
+    rows = list(csv.DictReader((tmp_path / "speed_vs_error.csv").open()))
+    assert {r["source"] for r in rows} == {"DI", "VD+PS"} and len(rows) == 8
+    finished = [r for r in rows if r["status"] == "finished"]
+    assert finished and all(float(r["error"]) >= 0 and float(r["s_per_sim_s"]) > 0 for r in finished)
+    assert "| yes |" in out.stdout  # a Pareto point is marked
+    assert (tmp_path / "speed_vs_error_shear_wave.png").exists()
+    data = json.loads((tmp_path / "speed_vs_error.json").read_text())
+    assert len(data["rows"]) == 8 and "load_at_start" in data
+    mine = run_script("speed_vs_error.py", "--scene", "hydrostatic", "--set", "spacing=0.1", "--t-end", "0.05",
+                      "--quick", "--quiet", "--sources", "DI", "--out", str(tmp_path / "mine"))
+    assert "| hydrostatic |" in mine.stdout
+    bad = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "speed_vs_error.py"), "--scene", "hydrostatic"],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode != 0 and "--t-end" in bad.stderr

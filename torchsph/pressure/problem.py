@@ -48,10 +48,10 @@ class PressureProblem:
         ctx, spec = self.ctx, self.config.spec(name)
         b, fluid = ctx.batch, ctx.fluid
         if ctx.mean_free is not None:
-            # a fully periodic fluid (no walls, no free surface): A has the constant vector in
-            # the null space of its transpose (sum_i (A p)_i = 0 for equal masses), so only the
-            # mean-free part of the source can be met; a uniform density offset of the
-            # sampling is left alone instead of stalling the solve at max_iter
+            # a fully periodic fluid (no walls, no free surface): sum_i (A p)_i = 2 sum_i a_i . C_i
+            # with C_i = sum_j m_j gradW_ij, which vanishes on a lattice, so only the mean-free
+            # part of the source can be met; a uniform density offset of the sampling is left
+            # alone instead of stalling the solve at max_iter (docs/solver.md)
             mean = scene_mean(rhs, b, ctx.num_scenes, fluid)
             rhs = rhs - torch.where(ctx.mean_free[b] & fluid, mean[b], torch.zeros_like(rhs))
         prev = self.warm.get(name)
