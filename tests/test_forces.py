@@ -215,12 +215,12 @@ def test_wall_motions_move_and_carry_velocity():
     torch.testing.assert_close(rot3.advance(x3, 0.0, 1.0), torch.tensor([[-1.0, 0.0, 0.5]], dtype=torch.float64))
 
 
-def test_batched_scenes_with_different_forces_equal_the_scenes_alone():
-    a = make_scene("dam_break_2d", spacing=0.1, viscosity=0.01)
-    b = make_scene("dam_break_2d", spacing=0.1)
-    together = Simulation([a, b], source="DI", dt=0.002)
-    alone = [Simulation(s, source="DI", dt=0.002) for s in (a, b)]
-    for _ in range(5):
+def batched_and_alone(a, b, steps, **kw):
+    """Scenes ``a`` and ``b`` stepped together and each alone: the batch's parts equal the runs
+    alone. Returns the batch's parts."""
+    together = Simulation([a, b], source="DI", **kw)
+    alone = [Simulation(s, source="DI", **kw) for s in (a, b)]
+    for _ in range(steps):
         together.step()
         for s in alone:
             s.step()
@@ -228,6 +228,12 @@ def test_batched_scenes_with_different_forces_equal_the_scenes_alone():
     for part, sim in zip(parts, alone):
         torch.testing.assert_close(part.pos, sim.state.pos, rtol=1e-10, atol=1e-12)
         torch.testing.assert_close(part.vel, sim.state.vel, rtol=1e-9, atol=1e-10)
+    return parts
+
+
+def test_batched_scenes_with_different_forces_equal_the_scenes_alone():
+    parts = batched_and_alone(make_scene("dam_break_2d", spacing=0.1, viscosity=0.01),
+                              make_scene("dam_break_2d", spacing=0.1), 5, dt=0.002)
     assert not torch.allclose(parts[0].vel, parts[1].vel)  # the viscosity made a difference
 
 
@@ -352,18 +358,8 @@ def test_shifting_moves_free_surface_particles_only_along_the_surface():
 
 
 def test_shifting_in_a_simulation_only_moves_the_scene_that_asks_for_it():
-    a = make_scene("taylor_green_2d", spacing=0.1)
-    b = make_scene("taylor_green_2d", spacing=0.1)
-    a.forces = list(a.forces) + [ParticleShifting(2.0, surface=0.0)]
-    together = Simulation([a, b], source="DI")
-    alone = [Simulation(s, source="DI") for s in (a, b)]
-    for _ in range(4):
-        together.step()
-        for s in alone:
-            s.step()
-    parts = together.state.split()
-    for part, sim in zip(parts, alone):
-        torch.testing.assert_close(part.pos, sim.state.pos, rtol=1e-10, atol=1e-12)
+    parts = batched_and_alone(make_scene("taylor_green_2d", spacing=0.1, shifting=2.0),
+                              make_scene("taylor_green_2d", spacing=0.1), 4)
     assert not torch.allclose(parts[0].pos, parts[1].pos, atol=1e-9)  # the shifting made a difference
     with pytest.raises(ValueError, match="coefficient"):
         ParticleShifting(0.0)
