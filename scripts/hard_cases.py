@@ -253,16 +253,18 @@ def run_case(name, case, source, solver, quiet, sim_kw=None):
 
 
 def largest_stable_cfl(source, solver, quick, quiet, sim_kw=None):
-    """The largest CFL of the ladder at which the dam break passes with no flag (and every smaller
-    one does)."""
-    best = None
+    """The largest CFL of the ladder at which the dam break passes and keeps its volume within
+    3 % (and every smaller one does): ``(cfl or None, {cfl: row})``. Speed is not a criterion
+    here: the surge front runs at about twice the free-fall speed of the column's height."""
+    best, rows = None, {}
     for c in CFL_LADDER:
         case = dict(build=lambda c=c: _dam_break_at(c, quick), t_end=0.5 if quick else 1.5)
         (r,) = run_case(f"ladder cfl {c:g}", case, source, solver, quiet, sim_kw)
-        if not r["passed"] or r["flags"]:
+        rows[f"{c:g}"] = r
+        if not r["passed"] or "drift" in r["flags"]:
             break
         best = c
-    return best
+    return best, rows
 
 
 # ----------------------------------------------------------------------------------- report
@@ -282,7 +284,7 @@ def table(results, label) -> str:
              "| case | source | lost | NaN | v_max / free fall | volume drift | E_max / E_0 - 1 | iterations | "
              "unconverged | retried | result |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, per_source in runs.items():
-        if name == "largest_stable_cfl":
+        if name in ("largest_stable_cfl", "ladder"):
             continue
         for source, rows in per_source.items():
             for r in rows:
@@ -291,7 +293,7 @@ def table(results, label) -> str:
                 lines.append(f"| {what}{extra} | {source} | {_fmt(r)} |")
     if "largest_stable_cfl" in runs:
         lines += ["", "Largest CFL of the ladder " + ", ".join(f"{c:g}" for c in CFL_LADDER)
-                  + " at which the dam break passes: "
+                  + " at which the dam break passes with its volume within 3 %: "
                   + ", ".join(f"{s} {c if c is not None else 'none'}" for s, c in runs["largest_stable_cfl"].items()) + "."]
     return "\n".join(lines)
 
@@ -337,8 +339,9 @@ def main(argv=None):
     t0 = time.perf_counter()
     for name in chosen:
         if name == "ladder":
-            runs["largest_stable_cfl"] = {s: largest_stable_cfl(s, solver, args.quick, args.quiet, sim_kw)
-                                          for s in sources}
+            ladder = {s: largest_stable_cfl(s, solver, args.quick, args.quiet, sim_kw) for s in sources}
+            runs["largest_stable_cfl"] = {s: best for s, (best, _) in ladder.items()}
+            runs["ladder"] = {s: rows for s, (_, rows) in ladder.items()}
         else:
             runs.setdefault(name, {})
             for source in sources:

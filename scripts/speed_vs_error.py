@@ -258,7 +258,8 @@ def plot(case, rows, ylabel, out):
     for source in dict.fromkeys(r["source"] for r in rows):
         pts = [r for r in rows if r["source"] == source and r.get("error") is not None]
         if pts:
-            ax.scatter([r["s_per_sim_s"] for r in pts], [max(r["error"], 1e-9) for r in pts], label=source,
+            label = source if pts[0]["code"] == "torchsph" else f"SPlisHSPlasH {source}"
+            ax.scatter([r["s_per_sim_s"] for r in pts], [max(r["error"], 1e-9) for r in pts], label=label,
                        color=colours.get(source), marker="s" if pts[0]["code"] == "SPlisHSPlasH" else "o")
             for r in pts:
                 ax.annotate(r["setting"], (r["s_per_sim_s"], max(r["error"], 1e-9)), fontsize=5)
@@ -303,8 +304,15 @@ def main(argv=None):
                     help="a Python with pysplishsplash==2.19.0 (default $TORCHSPH_ANCHOR_PYTHON): SPlisHSPlasH beside")
     ap.add_argument("--out", default=_repro.FIGURES)
     ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--plot-only", action="store_true", help="redraw the figures and tables from OUT/speed_vs_error.json")
     args = ap.parse_args(argv)
     cases = dict(CASES)
+    if args.plot_only:
+        with open(os.path.join(args.out, "speed_vs_error.json")) as f:
+            data = json.load(f)
+        report(data["rows"], list(dict.fromkeys(r["case"] for r in data["rows"])), cases, args.out,
+               data["load_at_start"], data["threads"])
+        return
     if args.scene:
         if args.t_end is None or not args.t_end > 0:
             ap.error("--scene needs --t-end (simulated seconds, > 0)")
@@ -362,7 +370,13 @@ def main(argv=None):
             w.writerow(r)
     _repro.save_json(dict(rows=rows, load_at_start=load, date=time.strftime("%Y-%m-%d %H:%M"),
                           threads=torch.get_num_threads()), args.out, "speed_vs_error.json")
-    print(f"\nload average at the start {load:.2f}, {torch.get_num_threads()} threads\n")
+    report(rows, chosen, cases, args.out, load, torch.get_num_threads())
+    print(f"\nwrote {os.path.join(args.out, 'speed_vs_error.csv')} and the figures ({time.perf_counter() - t0:.0f} s)")
+
+
+def report(rows, chosen, cases, out, load, threads):
+    """The tables (stdout) and one figure per case."""
+    print(f"\nload average at the start {load:.2f}, {threads} threads\n")
     print("| case | source | setting | error | s per simulated s | ms / step | iterations / step | Pareto |")
     print("|---|---|---|---|---|---|---|---|")
     for case in chosen:
@@ -373,12 +387,11 @@ def main(argv=None):
             who = r["source"] if r["code"] == "torchsph" else f"SPlisHSPlasH {r['source']}"
             print(f"| {case} | {who} | {r['setting']} | {err} | {r['s_per_sim_s']:.2f} | {r['ms_per_step']:.1f} | "
                   f"{r['iterations']:.1f} | {'yes' if r in front else ''} |")
-        plot(case, mine, cases[case][3], args.out)
+        plot(case, mine, cases[case][3] if case in cases else "mean density error", out)
     print("\n| case | target | cheapest setting | cost | error |\n|---|---|---|---|---|")
     for case in chosen:
         for line in recommend(case, [r for r in rows if r["case"] == case]):
             print(line)
-    print(f"\nwrote {os.path.join(args.out, 'speed_vs_error.csv')} and the figures ({time.perf_counter() - t0:.0f} s)")
 
 
 if __name__ == "__main__":

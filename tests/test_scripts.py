@@ -169,7 +169,7 @@ def test_hard_cases_quick(tmp_path):
     runs = data["default"]
     names = {"deep_tank", "impact", "jet", "cfl_0.6", "cfl_1", "cfl_1.5", "waterfall_fine", "corner_splash_3d",
              "isolated_particle", "thin_sheet", "batch", "slosh_float32"}
-    assert names | {"largest_stable_cfl"} == set(runs)
+    assert names | {"largest_stable_cfl", "ladder"} == set(runs)
     for name in names:
         assert set(runs[name]) == {"DI", "VD", "VD+PS"}, name
         for source, rows in runs[name].items():
