@@ -24,7 +24,7 @@ finishes with no particle lost and no NaN; it is flagged where the volume drifts
 (``drift``), a speed reaches twice the bound (``fast``) or the energy rises 1 % above the
 initial (``energy``; not for driven cases).
 
-    python scripts/hard_cases.py                      # the suite (about 30 min on 2 cores)
+    python scripts/hard_cases.py                      # the suite (about 45 min on 2 cores)
     python scripts/hard_cases.py --quick --out /tmp/h # coarse and short (about a minute)
     python scripts/hard_cases.py --cases impact,jet --sources VD+PS --solver warm_vd_dense=1.0 --label dense
 
@@ -316,7 +316,10 @@ def main(argv=None):
         key, sep, value = item.partition("=")
         if not sep:
             ap.error(f"--solver takes KEY=VALUE, got {item!r}")
-        solver[key] = json.loads(value) if value not in ("",) else value
+        try:
+            solver[key] = json.loads(value)
+        except json.JSONDecodeError:  # a word: accel=chebyshev
+            solver[key] = value
     sim_kw = {} if args.wall_distance is None else {"wall_distance": args.wall_distance}
     known = cases(args.quick)
     chosen = list(known) + ["ladder"] if args.cases == "all" else args.cases.split(",")

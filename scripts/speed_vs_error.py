@@ -19,7 +19,7 @@ SPlisHSPlasH IISPH and DFSPH run the dam break and the corner dam in the same ru
 machine, where a Python with ``pysplishsplash==2.19.0`` is given (``--anchor-python`` or
 ``$TORCHSPH_ANCHOR_PYTHON``).
 
-    python scripts/speed_vs_error.py                        # every case (about 30 min on 2 cores)
+    python scripts/speed_vs_error.py                        # every case (about 5 min on 2 cores)
     python scripts/speed_vs_error.py --cases dam_break_2d --quick --out /tmp/s   # a smoke test
     python scripts/speed_vs_error.py --scene drop --set spacing=0.04 --t-end 1   # your own scene
 
@@ -73,10 +73,14 @@ class Recorder(Observer):
         self.iterations.append(sum(v[0] for v in info.iterations.values()))
 
 
-def _rate(ts, values, t0=0.0):
-    """k of values ~ values[0] exp(-k t), least squares through the first point."""
-    pts = [(t - t0, math.log(v / values[0])) for t, v in zip(ts, values) if v > 0 and t > t0]
-    return -sum(t * y for t, y in pts) / max(sum(t * t for t, _ in pts), 1e-300)
+def _rate(ts, values):
+    """k of values ~ A exp(-k t): least-squares slope of log(values) (intercept fitted)."""
+    pts = [(t, math.log(v)) for t, v in zip(ts, values) if v > 0]
+    n = len(pts)
+    if n < 2:
+        return math.nan
+    mt, my = sum(t for t, _ in pts) / n, sum(y for _, y in pts) / n
+    return -sum((t - mt) * (y - my) for t, y in pts) / max(sum((t - mt) ** 2 for t, _ in pts), 1e-300)
 
 
 def err_hydrostatic(sim, rec, scene):
@@ -88,29 +92,35 @@ def err_hydrostatic(sim, rec, scene):
     return rms, {"spurious_speed": float(st.vel[f].norm(dim=1).max()), "volume_drift": _drift(rec)}
 
 
-def err_dam_break(sim, rec, scene):
-    a = 0.6
+def front_error(ts, front, a=0.6):
+    """Mean relative error of the surge front ``front`` (m from the left wall, at times ``ts``)
+    against Martin & Moyce's ``z / a`` at their times up to the end of the run."""
     scale = math.sqrt(2 * G / a)
     errs = []
     for T, Z in MARTIN_MOYCE:
         t = T / scale
-        if t > rec.t[-1] + 1e-9:
+        if t > ts[-1] + 1e-9:
             continue
-        k = min(range(len(rec.t)), key=lambda i: abs(rec.t[i] - t))
-        errs.append(abs(rec.front[k] / a - Z) / Z)
-    return sum(errs) / max(len(errs), 1), {"volume_drift": _drift(rec), "points": len(errs)}
+        k = min(range(len(ts)), key=lambda i: abs(ts[i] - t))
+        errs.append(abs(front[k] / a - Z) / Z)
+    return sum(errs) / max(len(errs), 1)
+
+
+def err_dam_break(sim, rec, scene):
+    return front_error(rec.t, rec.front), {"volume_drift": _drift(rec)}
 
 
 def err_shear(sim, rec, scene, nu=0.01):
+    """The amplitude (projection of v_x on sin(k y)) decays as exp(-nu k^2 t)."""
     exact = nu * (2 * math.pi) ** 2
-    rate = _rate([0.0] + rec.t, [1.0] + [a / scene.fluid_vel[:, 0].abs().max().item() for a in rec.amp])
+    rate = _rate(rec.t, rec.amp)
     return abs(rate / exact - 1), {"rate": rate, "exact": exact}
 
 
 def err_tgv(sim, rec, scene):
+    """The kinetic energy decays as exp(-16 pi^2 t / Re)."""
     exact = 16 * math.pi**2 / 100.0
-    e0 = float((scene.fluid_vel**2).sum()) * (sim.state.mass[0].item())
-    rate = _rate([0.0] + rec.t, [1.0] + [e / e0 for e in rec.ekin])
+    rate = _rate(rec.t, rec.ekin)
     return abs(rate / exact - 1), {"rate": rate, "exact": exact}
 
 
@@ -194,8 +204,12 @@ def run_one(case, scene_fn, t_end, error_fn, source, label, kw_fn, spec, quiet):
 
 
 # -------------------------------------------------------------------------------- SPlisHSPlasH
-def run_anchor(case, method, spacing, t_end, cfl, python, quiet):
-    """SPlisHSPlasH on the same scene; None where it cannot run here."""
+def run_anchor(case, method, scene, t_end, cfl, python, quiet):
+    """SPlisHSPlasH on the same scene at the same CFL rule and step cap; None where it cannot run
+    here. Its rule is ``dt = 0.4 f d / v_max`` (cflFactor f, particle diameter d, our spacing),
+    ours ``dt = cfl h / v_max``, so ``f = cfl / 0.4``."""
+    spacing = scene.spacing
+    cap = _cfl(scene, cfl).get("dt_max", 0.005)
     if not python or not os.path.exists(ANCHOR):
         return None
     import numpy as np
@@ -203,7 +217,7 @@ def run_anchor(case, method, spacing, t_end, cfl, python, quiet):
     with tempfile.TemporaryDirectory() as tmp:
         dump = os.path.join(tmp, "d.npz")
         cmd = [python, ANCHOR, "--method", method, "--radius", str(spacing / 2), "--time", str(t_end), "--quiet",
-               "--cfl", "cfl", "--cfl-factor", str(cfl), "--cfl-max-dt", "0.005", "--dump", dump]
+               "--cfl", "cfl", "--cfl-factor", str(cfl / 0.4), "--cfl-max-dt", str(cap), "--dump", dump]
         if case == "dam_break_2d":
             cmd += ["--dim", "2", "--tank", "3.22", "2.0", "--column", "0.6", "1.2", "--no-lid"]
         else:
@@ -221,17 +235,8 @@ def run_anchor(case, method, spacing, t_end, cfl, python, quiet):
                    wall_s=wall, t=res["sim_time"], steps=res["steps"], particles=res["fluid_particles"],
                    s_per_sim_s=wall / max(res["sim_time"], 1e-12), ms_per_step=res["ms_per_step"],
                    iterations=(res["pressure_iters_mean"] or 0) + (res.get("divergence_iters_mean") or 0))
-        if case == "dam_break_2d":
-            a, scale = 0.6, math.sqrt(2 * G / 0.6)
-            ts, front = d["t"], d["front"][:, 0]
-            x0 = float(d["fluid_initial"][:, 0].min())  # its tank starts at its own origin
-            errs = []
-            for T, Z in MARTIN_MOYCE:
-                t = T / scale
-                if t <= ts[-1]:
-                    k = int(abs(ts - t).argmin())
-                    errs.append(abs((front[k] - x0 + 1.1 * spacing) / a - Z) / Z)  # its wall 1.1 spacings left of the fluid
-            row["error"] = sum(errs) / max(len(errs), 1)
+        if case == "dam_break_2d":  # its left wall is at x = 0, as ours
+            row["error"] = front_error(list(d["t"]), list(d["front"][:, 0]))
             row["volume_drift"] = 1 - (res.get("volume_clamped_ratio_min") or 1)
         else:
             row["error"] = res["avg_density_err_mean"]
@@ -352,10 +357,10 @@ def main(argv=None):
               f"{row['s_per_sim_s']:.2f} s per simulated s, {row['iterations']:.1f} iterations/step", flush=True)
     for case in chosen:
         if case in ("dam_break_2d", "corner_dam_3d") and args.anchor_python and not args.scene:
-            spacing = cases[case][0](args.quick).spacing
+            scene = cases[case][0](args.quick)
             for method in ("IISPH", "DFSPH"):
                 for cfl in ((0.4,) if args.quick else (0.4, 0.8)):
-                    row = run_anchor(case, method, spacing, cases[case][1](args.quick), cfl, args.anchor_python,
+                    row = run_anchor(case, method, scene, cases[case][1](args.quick), cfl, args.anchor_python,
                                      args.quiet)
                     if row:
                         rows.append(row)

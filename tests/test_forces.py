@@ -341,20 +341,20 @@ def test_shifting_leaves_a_lattice_alone_and_carries_a_linear_velocity_field():
     assert float(err.median()) < 0.1  # the velocity moved with the particle (uncorrected: 1)
 
 
-def test_shifting_moves_free_surface_particles_only_along_the_surface():
-    """A block with a free top: particles below the surface threshold keep their height."""
+def test_shifting_leaves_free_surface_particles_in_place():
+    """A block with a free surface: particles below the surface threshold are not shifted (they
+    would be pushed outwards), interior particles are; with surface=0 the surface moves too."""
     pos = jittered_lattice(10, 2, spacing=H, jitter=0.3, seed=6)
     st = ParticleState.create(pos, 1000.0 * H**2, vel=torch.full_like(pos, 1.0))
     ctx = context(st, dt=0.01)
     surface = ctx.rho / 1000.0 < 0.9
     assert 10 < int(surface.sum()) < st.num_particles // 2
-    free, _ = ParticleShifting(2.0, max_shift=0.5, correct_velocity=False).correct(ctx, st.pos, st.vel)
-    grad_c = ctx.sums.C
-    normal = grad_c / grad_c.norm(dim=1, keepdim=True)
-    along = ((free - st.pos) * normal).sum(1)
-    assert float(along[surface].abs().max()) < 1e-14
+    moved, _ = ParticleShifting(2.0, max_shift=0.5, correct_velocity=False).correct(ctx, st.pos, st.vel)
+    step = (moved - st.pos).norm(dim=1)
+    assert float(step[surface].max()) == 0.0 and float(step[~surface].max()) > 1e-3 * H
     none, _ = ParticleShifting(2.0, max_shift=0.5, surface=0.0, correct_velocity=False).correct(ctx, st.pos, st.vel)
-    assert float(((none - st.pos) * normal).sum(1)[surface].abs().max()) > 1e-6 * H  # without: it moves out
+    outward = ((none - st.pos) * ctx.sums.C).sum(1)  # C points into the fluid: the shift points out
+    assert float(outward[surface].max()) < 0 and float((none - st.pos)[surface].norm(dim=1).max()) > 1e-3 * H
 
 
 def test_shifting_in_a_simulation_only_moves_the_scene_that_asks_for_it():

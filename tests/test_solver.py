@@ -71,7 +71,7 @@ def test_chebyshev_reaches_the_direct_solution_in_fewer_iterations(rho):
     assert pi.converged.all() and ci.converged.all()
     scale = float(exact.abs().max())
     assert float((cheb - exact).abs().max()) < 1e-4 * scale and float((plain - exact).abs().max()) < 1e-4 * scale
-    # given the spectral radius (here 0.99933) it is optimal; the estimate from the first
+    # given the spectral radius (0.999, just above the true 0.99853) it is near optimal; the estimate from the first
     # iterations sees the fast modes' decay and comes out low, which is slower but safe
     assert (ci.iterations * (5 if rho else 2.5) < pi.iterations).all(), (ci.iterations, pi.iterations)
 
@@ -89,6 +89,11 @@ def test_chebyshev_with_clamping_keeps_rows_non_negative_and_converges():
     assert ci.converged.all() and bool((cheb >= 0).all())
     torch.testing.assert_close(cheb, plain, atol=1e-5 * float(plain.abs().max()), rtol=0)
     assert int(ci.iterations[0]) < int(pi.iterations[0])
+    # float32 and a source already met: no 0 / 0 in the estimate
+    zero, zi = relaxed_jacobi(lambda x: A.float() @ x, A.diag().float(), torch.zeros(n), torch.zeros(n),
+                              JacobiSettings(tol=1e-6, min_iter=12, accel="chebyshev"), mask=kw["mask"],
+                              batch=kw["batch"], num_scenes=1)
+    assert bool(torch.isfinite(zero).all()) and float(zero.abs().max()) == 0.0 and zi.converged.all()
     with pytest.raises(ValueError, match="acceleration"):
         JacobiSettings(tol=1e-3, accel="multigrid")
     with pytest.raises(ValueError, match="chebyshev_rho"):

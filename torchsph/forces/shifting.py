@@ -10,9 +10,10 @@ capped at ``max_shift`` spacings, and its velocity is carried to the new place b
 order Taylor expansion ``v_i += (grad v)_i dr_i`` (the eq. 19 velocity gradient), so the shift
 moves the sampling points, not the flow. It counters the tensile instability, the pairing of
 particles under negative pressure (Taylor-Green vortex, vortex cores), which the pressure
-solve cannot see. At a free surface ``grad C`` points into the fluid; particles whose
-concentration is below ``surface`` shift only along the surface (the normal part of ``dr`` is
-removed), as in Lind et al. 2012. With the rest volumes ``V_j`` the concentration is
+solve cannot see. At a free surface ``grad C`` points into the fluid, and shifting down it
+would spread the surface outwards; particles whose concentration is below ``surface`` are not
+shifted. (Lind et al. 2012 shift them along the surface, with a normal from a smoothed
+gradient; with the normal from ``grad C`` itself that tangential part is zero.) With the rest volumes ``V_j`` the concentration is
 ``rho_i / rho0``. Walls enter ``C`` with their volumes ``Psi_b / rho0``, so fluid is not shifted
 into them.
 
@@ -38,8 +39,8 @@ class ParticleShifting:
         coefficient: ``A`` in ``D = A h |v| dt`` (Skillen et al. 2013 use 2; 1-6 is the range
             found stable there).
         max_shift: the largest shift per step, in spacings.
-        surface: concentration below which a particle is a free-surface particle and shifts
-            only tangentially (0: no surface treatment, for flows without a free surface).
+        surface: concentration below which a particle is a free-surface particle and is not
+            shifted (0: every particle is shifted, for flows without a free surface).
         correct_velocity: carry the velocity to the shifted position (Taylor expansion).
     """
 
@@ -68,11 +69,8 @@ class ParticleShifting:
         grad_c = sums.C / ctx.rho0  # sum_j m_j gradW_ij / rho0
         speed = vel.norm(dim=1, keepdim=True)
         shift = -self.coefficient * h * ctx.dt * speed * grad_c
-        if self.surface > 0:
-            conc = ctx.rho / ctx.rho0
-            normal = grad_c / grad_c.norm(dim=1, keepdim=True).clamp_min(1e-30)
-            tangential = shift - (shift * normal).sum(1, keepdim=True) * normal
-            shift = torch.where((conc < self.surface).unsqueeze(1), tangential, shift)
+        if self.surface > 0:  # free-surface particles (concentration rho / rho0 below it) stay
+            shift = torch.where((ctx.rho / ctx.rho0 < self.surface).unsqueeze(1), torch.zeros_like(shift), shift)
         cap = self.max_shift * h  # the kernel's h is the particle spacing
         length = shift.norm(dim=1, keepdim=True)
         shift = shift * (cap / length.clamp_min(cap)) * ctx.fluid_col

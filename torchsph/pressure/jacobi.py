@@ -150,7 +150,10 @@ def _chebyshev(p_hat, p, p_before, weight, rho, err, err_delay, iterations, sett
     if settings.chebyshev_rho == 0:  # estimate rho per scene from the residual's decay over the delay
         start = k == delay // 2
         err_delay = torch.where(start, err, err if err_delay is None else err_delay)
-        ratio = (err / err_delay.clamp_min(1e-300)).clamp(min=0.0, max=1.0) ** (1.0 / max(delay - delay // 2, 1))
+        ratio = err / err_delay.clamp_min(torch.finfo(err.dtype).tiny)
+        # a residual that did not fall over the delay (or was 0) tells nothing: plain Jacobi (rho 0)
+        ratio = torch.where(torch.isfinite(ratio) & (ratio < 1.0), ratio, torch.zeros_like(ratio))
+        ratio = ratio ** (1.0 / max(delay - delay // 2, 1))
         rho = torch.where(k == delay, ratio.clamp(max=RHO_MAX), rho)
     on = k >= delay
     first = k == delay
