@@ -195,7 +195,10 @@ def test_speed_vs_error_quick(tmp_path):
     rows = list(csv.DictReader((tmp_path / "speed_vs_error.csv").open()))
     assert {r["source"] for r in rows} == {"DI", "VD+PS"} and len(rows) == 8
     finished = [r for r in rows if r["status"] == "finished"]
-    assert finished and all(float(r["error"]) >= 0 and float(r["s_per_sim_s"]) > 0 for r in finished)
+    assert finished and all(float(r["s_per_sim_s"]) > 0 for r in finished)
+    # the oracle: the viscous wave decays at nu k^2 within 10 % even at spacing 0.1
+    assert all(0 <= float(r["error"]) < 0.1 for r in finished), [r["error"] for r in finished]
+    assert all(abs(float(r["rate"]) / float(r["exact"]) - 1) == pytest.approx(float(r["error"])) for r in finished)
     assert "| yes |" in out.stdout  # a Pareto point is marked
     assert (tmp_path / "speed_vs_error_shear_wave.png").exists()
     data = json.loads((tmp_path / "speed_vs_error.json").read_text())
