@@ -34,9 +34,9 @@ from torchsph import Simulation, make_scene  # noqa: E402
 ANCHOR = os.path.join(HERE, "..", "..", "shared", "anchors", "splishsplash", "run_anchor.py")
 
 
-def run_torchsph(source, dt, args, tol_di=None):
+def run_torchsph(source, dt, args, tol_di=None, accel="jacobi"):
     scene = make_scene("corner_dam_3d", block=args.block, spacing=args.spacing, wall_gap=1.1)
-    solver = {"min_iter": args.min_iter}
+    solver = {"min_iter": args.min_iter, "accel": accel}
     if tol_di is not None:
         solver["tol_di"] = tol_di
     sim = Simulation(scene, source=source, dt=dt, dtype=getattr(torch, args.dtype), solver=solver)
@@ -48,7 +48,8 @@ def run_torchsph(source, dt, args, tol_di=None):
     iters = [sum(v[0] for v in r.iterations.values()) for r in rows]
     pressure_ms = sum(r.ms["pressure"] for r in rows)
     return dict(
-        code="torchsph", method=source if tol_di is None else f"{source} (tol_di={tol_di:g})", dt=dt, fluid=scene.num_fluid, boundary=scene.num_boundary,
+        code="torchsph", method=(source if tol_di is None else f"{source} (tol_di={tol_di:g})")
+        + ("" if accel == "jacobi" else f" ({accel})"), dt=dt, fluid=scene.num_fluid, boundary=scene.num_boundary,
         ms_per_step=statistics.median(r.ms["total"] for r in rows),
         ms_neighbors=statistics.median(r.ms["neighbors"] for r in rows),
         ms_pressure=statistics.median(r.ms["pressure"] for r in rows),
@@ -96,6 +97,8 @@ def main(argv=None):
     ap.add_argument("--di-tols", default="0.0025",
                     help="extra DI runs at these tol_di (comma-separated; empty: none), to compare with "
                          "SPlisHSPlasH at an equal measured density error (it stops on a signed mean error)")
+    ap.add_argument("--accels", default="jacobi",
+                    help="solver iterations to compare, comma-separated: jacobi (the paper's), chebyshev")
     ap.add_argument("--anchor-python", help="Python with pysplishsplash 2.19.0 (or $TORCHSPH_ANCHOR_PYTHON)")
     ap.add_argument("--timeout", type=float, default=900)
     ap.add_argument("--json", help="also write the raw results here")
@@ -105,9 +108,11 @@ def main(argv=None):
     results = []
     for dt in [float(x) for x in args.dts.split(",")]:
         for source in args.sources.split(","):
-            t0 = time.perf_counter()
-            results.append(run_torchsph(source, dt, args))
-            print(f"  torchsph {source} dt={dt}: {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+            for accel in args.accels.split(","):
+                t0 = time.perf_counter()
+                results.append(run_torchsph(source, dt, args, accel=accel))
+                print(f"  torchsph {source} {accel} dt={dt}: {time.perf_counter() - t0:.1f} s", file=sys.stderr,
+                      flush=True)
         if "DI" in args.sources.split(","):
             for tol in [float(x) for x in args.di_tols.split(",") if x.strip()]:
                 results.append(run_torchsph("DI", dt, args, tol_di=tol))
