@@ -47,6 +47,9 @@ def run_torchsph(source, dt, args, tol_di=None, accel="jacobi"):
             rows.append(info)
     iters = [sum(v[0] for v in r.iterations.values()) for r in rows]
     pressure_ms = sum(r.ms["pressure"] for r in rows)
+    solve_ms = sum(v for r in rows for k, v in r.ms.items() if k.startswith("solve_"))  # the Jacobi loops alone
+    num_pairs = sim._pairs()[0].i.numel()  # the last state's pairs, outside the timed steps
+    traffic = bytes_per_iteration(sim.state.num_particles, num_pairs, 3, sim.dtype)
     return dict(
         code="torchsph", method=(source if tol_di is None else f"{source} (tol_di={tol_di:g})")
         + ("" if accel == "jacobi" else f" ({accel})"), dt=dt, fluid=scene.num_fluid, boundary=scene.num_boundary,
@@ -54,10 +57,35 @@ def run_torchsph(source, dt, args, tol_di=None, accel="jacobi"):
         ms_neighbors=statistics.median(r.ms["neighbors"] for r in rows),
         ms_pressure=statistics.median(r.ms["pressure"] for r in rows),
         ms_per_iteration=pressure_ms / max(sum(iters), 1),
+        iteration_gb_s=traffic / (solve_ms / max(sum(iters), 1) * 1e-3) / 1e9,
         iterations=sum(iters) / len(iters),
         iterations_by_solve={n: sum(r.iterations[n][0] for r in rows) / len(rows) for n in rows[0].iterations},
         density_error=sum(r.density_error_avg[0] for r in rows) / len(rows),
     )
+
+
+def memory_bandwidth(dtype, mbytes=256, repeats=7):
+    """This machine's memory bandwidth (GB/s) as torch sees it: the median copy of a buffer far
+    larger than the caches, counting the bytes read and written."""
+    n = mbytes * 2**20 // torch.tensor([], dtype=dtype).element_size()
+    a, b = torch.ones(n, dtype=dtype), torch.empty(n, dtype=dtype)
+    b.copy_(a)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        b.copy_(a)
+        times.append(time.perf_counter() - t0)
+    return 2 * n * a.element_size() / statistics.median(times) / 1e9
+
+
+def bytes_per_iteration(num_particles, num_pairs, dim, dtype):
+    """The least memory traffic of one Jacobi iteration with the CSR operator: ``A p`` is 2d
+    sparse products (the pressure acceleration's d, the density rate's d), each reading the
+    values and 32-bit column indices of every pair once and the row pointers, the input and
+    the output once per particle; the Jacobi update then reads and writes about eight vectors."""
+    s = torch.tensor([], dtype=dtype).element_size()
+    per_product = num_pairs * (s + 4) + num_particles * (4 + 2 * s)
+    return 2 * dim * per_product + 8 * num_particles * s
 
 
 def run_anchor(dt, args):
@@ -105,6 +133,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     load = os.getloadavg()[0]
+    bandwidth = memory_bandwidth(getattr(torch, args.dtype))
     results = []
     for dt in [float(x) for x in args.dts.split(",")]:
         for source in args.sources.split(","):
@@ -121,7 +150,8 @@ def main(argv=None):
             results.append(anchor)
     print(f"\nCorner breaking dam, spacing {args.spacing}, {results[0]['fluid']} fluid + {results[0]['boundary']} wall "
           f"particles, {args.steps} timed steps after {args.warmup} warm-up, torchsph {args.dtype} with "
-          f"{torch.get_num_threads()} threads; load average at start {load:.2f}\n")
+          f"{torch.get_num_threads()} threads; load average at start {load:.2f}; memory bandwidth (copy) "
+          f"{bandwidth:.1f} GB/s\n")
     print("| dt (ms) | code | method | ms / step | neighbours ms | pressure ms | ms / iteration | iterations / step | "
           "mean density error (%) | step vs SPlisHSPlasH | iteration vs SPlisHSPlasH |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
@@ -132,11 +162,17 @@ def main(argv=None):
         its = " + ".join(f"{v:.2f}" for v in r["iterations_by_solve"].values())
         print(f"| {1e3 * r['dt']:g} | {r['code']} | {r['method']} | {r['ms_per_step']:.1f} | {r['ms_neighbors']:.1f} | "
               f"{r['ms_pressure']:.1f} | {r['ms_per_iteration']:.2f} | {its} | {100 * r['density_error']:.4f} | {rs} | {ri} |")
+    print("\nOne pressure iteration against the memory bandwidth (its least traffic, bytes_per_iteration, over "
+          "the time of the solves' Jacobi loops per iteration):")
+    for r in results:
+        if "iteration_gb_s" in r:
+            print(f"  dt {1e3 * r['dt']:g} ms, {r['method']}: {r['iteration_gb_s']:.1f} GB/s = "
+                  f"{100 * r['iteration_gb_s'] / bandwidth:.0f} % of {bandwidth:.1f} GB/s")
     if not any(r["code"] == "SPlisHSPlasH" for r in results):
         print("\n(SPlisHSPlasH not run: set TORCHSPH_ANCHOR_PYTHON to a Python with pysplishsplash==2.19.0)")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(dict(results=results, load=load), f, indent=1)
+            json.dump(dict(results=results, load=load, bandwidth_gb_s=bandwidth), f, indent=1)
 
 
 if __name__ == "__main__":

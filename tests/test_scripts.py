@@ -45,6 +45,8 @@ def test_bench_solver_tiny(tmp_path):
     data = json.loads(path.read_text())
     assert {r["method"] for r in data["results"]} == {"DI", "VD", "VD+PS", "DI (tol_di=0.0025)"}
     assert all(r["iterations"] >= 2 for r in data["results"])
+    assert data["bandwidth_gb_s"] > 0 and all(r["iteration_gb_s"] > 0 for r in data["results"])
+    assert "% of" in out.stdout
 
 
 def test_docs_python_example_runs():
