@@ -10,6 +10,7 @@ import time
 ROOT = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, ROOT)
 
+from torchsph.cli import _parse_sets  # noqa: E402
 from torchsph.io.writers import ProgressBar  # noqa: E402
 from torchsph.observers import Observer  # noqa: E402
 
@@ -26,6 +27,16 @@ def add_common(ap, *, spacing, fine, t_end):
     ap.add_argument("--out", default=FIGURES, help="folder for the PNG figures and the raw numbers (JSON)")
     ap.add_argument("--quiet", action="store_true")
     ap.set_defaults(fine_spacing=fine)
+
+
+def assignments(ap, items, flag):
+    """``KEY=VALUE`` options (``flag``, repeatable) as a dict, values parsed as by ``torchsph run
+    --set`` (JSON where they parse, else strings); a malformed one is an argparse error."""
+    try:
+        return _parse_sets(items)
+    except ValueError:
+        bad = next(item for item in items if "=" not in item)
+        ap.error(f"{flag} takes KEY=VALUE, got {bad!r}")
 
 
 def spacing_of(args):

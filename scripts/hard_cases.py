@@ -311,15 +311,7 @@ def main(argv=None):
     ap.add_argument("--out", default=_repro.FIGURES)
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
-    solver = {}
-    for item in args.solver:
-        key, sep, value = item.partition("=")
-        if not sep:
-            ap.error(f"--solver takes KEY=VALUE, got {item!r}")
-        try:
-            solver[key] = json.loads(value)
-        except json.JSONDecodeError:  # a word: accel=chebyshev
-            solver[key] = value
+    solver = _repro.assignments(ap, args.solver, "--solver")
     sim_kw = {} if args.wall_distance is None else {"wall_distance": args.wall_distance}
     known = cases(args.quick)
     chosen = list(known) + ["ladder"] if args.cases == "all" else args.cases.split(",")

@@ -321,15 +321,7 @@ def main(argv=None):
     if args.scene:
         if args.t_end is None or not args.t_end > 0:
             ap.error("--scene needs --t-end (simulated seconds, > 0)")
-        params = {}
-        for item in args.set:
-            key, sep, value = item.partition("=")
-            if not sep:
-                ap.error(f"--set takes KEY=VALUE, got {item!r}")
-            try:
-                params[key] = json.loads(value)
-            except json.JSONDecodeError:
-                params[key] = value
+        params = _repro.assignments(ap, args.set, "--set")
         build = (lambda q: load_scene(args.scene)) if os.path.exists(args.scene) else \
             (lambda q: make_scene(args.scene, **params))
         probe = build(False)
