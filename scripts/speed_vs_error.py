@@ -54,20 +54,43 @@ MARTIN_MOYCE = ((0.832, 1.217), (1.219, 1.474), (1.997, 2.292), (2.547, 2.995), 
 
 
 # ----------------------------------------------------------------------------------- metrics
-class Recorder(Observer):
-    """Per-step series the error measures need."""
+def _front(sim):
+    """The surge front: the largest x of the fluid (m from the left wall)."""
+    return float(sim.state.pos[sim.state.fluid, 0].max())
 
-    def __init__(self):
-        self.t, self.front, self.amp, self.ekin, self.density_error, self.volume, self.iterations = ([] for _ in range(7))
+
+def _amplitude(sim):
+    """The shear wave's amplitude: the projection of v_x on sin(2 pi y / L)."""
+    st = sim.state
+    f = st.fluid
+    sv = torch.sin(2 * math.pi * st.pos[f, 1] / max(sim.domain.upper[1] - sim.domain.lower[1], 1e-12))
+    return float((st.vel[f, 0] * sv).sum() / (sv * sv).sum().clamp_min(1e-30))
+
+
+def _kinetic(sim):
+    """Twice the fluid's kinetic energy."""
+    st = sim.state
+    f = st.fluid
+    return float((st.mass[f] * (st.vel[f] ** 2).sum(1)).sum())
+
+
+SERIES = {"front": _front, "amp": _amplitude, "ekin": _kinetic}
+
+
+class Recorder(Observer):
+    """Per-step series: time, density error, volume and iterations (from the step's statistics)
+    and, of ``SERIES``, only the ones in ``needs`` (each costs a reduction inside the timed run)."""
+
+    def __init__(self, needs=()):
+        self.needs = tuple(needs)
+        self.t, self.density_error, self.volume, self.iterations = [], [], [], []
+        for name in self.needs:
+            setattr(self, name, [])
 
     def on_step(self, sim, info):
-        st = sim.state
-        f = st.fluid
         self.t.append(sim.t)
-        self.front.append(float(st.pos[f, 0].max()))
-        sv = torch.sin(2 * math.pi * st.pos[f, 1] / max(sim.domain.upper[1] - sim.domain.lower[1], 1e-12))
-        self.amp.append(float((st.vel[f, 0] * sv).sum() / (sv * sv).sum().clamp_min(1e-30)))
-        self.ekin.append(float((st.mass[f] * (st.vel[f] ** 2).sum(1)).sum()))
+        for name in self.needs:
+            getattr(self, name).append(SERIES[name](sim))
         self.density_error.append(info.density_error_avg[0])
         self.volume.append(info.volume_ratio[0])
         self.iterations.append(sum(v[0] for v in info.iterations.values()))
@@ -126,6 +149,9 @@ def err_tgv(sim, rec, scene):
 
 def err_density(sim, rec, scene):
     return sum(rec.density_error) / max(len(rec.density_error), 1), {"volume_drift": _drift(rec)}
+
+
+NEEDS = {err_dam_break: ("front",), err_shear: ("amp",), err_tgv: ("ekin",)}  # the series each error reads
 
 
 def _drift(rec):
@@ -187,7 +213,7 @@ def run_one(case, scene_fn, t_end, error_fn, source, label, kw_fn, spec, quiet):
     scene = scene_fn()
     kw = kw_fn(scene)
     sim = Simulation(scene, source=source, solver=_solver(source, spec), **kw)
-    rec = Recorder()
+    rec = Recorder(NEEDS.get(error_fn, ()))
     sim.add_observer(rec)
     status, wall = _repro.run(sim, t_end, lambda s, i: None, label=f"{case} {source} {label}", quiet=quiet)
     row = dict(case=case, code="torchsph", source=source, setting=label, status=status, wall_s=wall,

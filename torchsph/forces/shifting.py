@@ -64,7 +64,7 @@ class ParticleShifting:
     def correct(self, ctx, pos: torch.Tensor, vel: torch.Tensor):
         """``(pos, vel)`` after the shift, for the positions and velocities at the step's end
         (fluid rows change; wall rows are returned as given)."""
-        st, sums, h = ctx.state, ctx.sums, ctx.kernel.h
+        sums, h = ctx.sums, ctx.kernel.h
         # with rest volumes V_j = m_j / rho0 (walls: Psi_b / rho0) the concentration is rho_i / rho0
         grad_c = sums.C / ctx.rho0  # sum_j m_j gradW_ij / rho0
         speed = vel.norm(dim=1, keepdim=True)
