@@ -132,6 +132,13 @@ def main(argv=None):
     ap.add_argument("--json", help="also write the raw results here")
     args = ap.parse_args(argv)
 
+    from torchsph.pressure import SolverConfig
+
+    for accel in args.accels.split(","):
+        try:
+            SolverConfig(accel=accel)
+        except ValueError as exc:
+            ap.error(f"--accels: {exc}")
     load = os.getloadavg()[0]
     bandwidth = memory_bandwidth(getattr(torch, args.dtype))
     results = []

@@ -313,6 +313,10 @@ def main(argv=None):
     args = ap.parse_args(argv)
     solver = _repro.assignments(ap, args.solver, "--solver")
     sim_kw = {} if args.wall_distance is None else {"wall_distance": args.wall_distance}
+    try:  # the settings are checked where they are given, by the Simulation that will use them
+        Simulation(isolated_particle_scene(0.05), solver=solver or None, **sim_kw)
+    except ValueError as exc:
+        ap.error(str(exc))
     known = cases(args.quick)
     chosen = list(known) + ["ladder"] if args.cases == "all" else args.cases.split(",")
     unknown = [c for c in chosen if c not in known and c != "ladder"]

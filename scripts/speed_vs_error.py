@@ -25,7 +25,8 @@ machine, where a Python with ``pysplishsplash==2.19.0`` is given (``--anchor-pyt
 
 A scene of your own (a registered name with ``--set`` parameters, or a scene file) is measured by
 its mean density error and its volume drift. Writes ``OUT/speed_vs_error.csv``, one PNG per case
-and ``OUT/speed_vs_error.json``; prints the recommendation table.
+and ``OUT/speed_vs_error.json`` (the rows of cases not run again are kept); prints the
+recommendation table.
 """
 
 from __future__ import annotations
@@ -333,11 +334,14 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="coarse, short and fewer settings (a smoke test)")
     ap.add_argument("--anchor-python", default=os.environ.get("TORCHSPH_ANCHOR_PYTHON"),
                     help="a Python with pysplishsplash==2.19.0 (default $TORCHSPH_ANCHOR_PYTHON): SPlisHSPlasH beside")
-    ap.add_argument("--out", default=_repro.FIGURES)
+    ap.add_argument("--out", help="folder of the CSV, JSON and figures (default docs/figures; with --scene "
+                                  "./speed_vs_error_<scene>); cases not run again keep their rows there")
     ap.add_argument("--quiet", action="store_true")
     ap.add_argument("--plot-only", action="store_true", help="redraw the figures and tables from OUT/speed_vs_error.json")
     args = ap.parse_args(argv)
     cases = dict(CASES)
+    if args.out is None:
+        args.out = _repro.FIGURES if not args.scene else f"speed_vs_error_{os.path.basename(args.scene).split('.')[0]}"
     if args.plot_only:
         with open(os.path.join(args.out, "speed_vs_error.json")) as f:
             data = json.load(f)
@@ -345,12 +349,15 @@ def main(argv=None):
                data["load_at_start"], data["threads"])
         return
     if args.scene:
-        if args.t_end is None or not args.t_end > 0:
-            ap.error("--scene needs --t-end (simulated seconds, > 0)")
+        if args.t_end is None or not 0 < args.t_end < math.inf:
+            ap.error("--scene needs --t-end (simulated seconds, a finite number > 0)")
         params = _repro.assignments(ap, args.set, "--set")
         build = (lambda q: load_scene(args.scene)) if os.path.exists(args.scene) else \
             (lambda q: make_scene(args.scene, **params))
-        probe = build(False)
+        try:
+            probe = build(False)
+        except ValueError as exc:
+            ap.error(str(exc))
         kind = "dt" if probe.dt is not None and probe.cfl is None else "cfl"
         cases = {probe.name: (build, lambda q: args.t_end, err_density, "mean density error", kind)}
         chosen = [probe.name]
@@ -384,14 +391,25 @@ def main(argv=None):
                         rows.append(row)
                         print(f"SPlisHSPlasH {case} {method} CFL {cfl}: error {row['error']:.3g}, "
                               f"{row['s_per_sim_s']:.2f} s per simulated s", flush=True)
+    # the cases not run this time keep their rows (a rerun of one case loses no other)
+    path = os.path.join(args.out, "speed_vs_error.json")
+    kept = []
+    if os.path.exists(path):
+        with open(path) as f:
+            earlier = json.load(f)
+        if earlier.get("quick", args.quick) == args.quick:  # a quick run never mixes with a full one
+            kept = [r for r in earlier["rows"] if r["case"] not in chosen]
+    for r in rows:
+        r.update(load_at_start=load, date=time.strftime("%Y-%m-%d %H:%M"))
+    everything = kept + rows
     with open(os.path.join(args.out, "speed_vs_error.csv"), "w", newline="") as f:
         keys = ["case", "code", "source", "setting", "status", "error", "s_per_sim_s", "ms_per_step", "iterations",
-                "steps", "t", "particles", "volume_drift", "spurious_speed", "rate", "exact"]
+                "steps", "t", "particles", "volume_drift", "spurious_speed", "rate", "exact", "load_at_start", "date"]
         w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
         w.writeheader()
-        for r in rows:
+        for r in everything:
             w.writerow(r)
-    _repro.save_json(dict(rows=rows, load_at_start=load, date=time.strftime("%Y-%m-%d %H:%M"),
+    _repro.save_json(dict(rows=everything, quick=args.quick, load_at_start=load, date=time.strftime("%Y-%m-%d %H:%M"),
                           threads=torch.get_num_threads()), args.out, "speed_vs_error.json")
     report(rows, chosen, cases, args.out, load, torch.get_num_threads())
     print(f"\nwrote {os.path.join(args.out, 'speed_vs_error.csv')} and the figures ({time.perf_counter() - t0:.0f} s)")

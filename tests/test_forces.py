@@ -365,3 +365,8 @@ def test_shifting_in_a_simulation_only_moves_the_scene_that_asks_for_it():
         ParticleShifting(0.0)
     with pytest.raises(ValueError, match="max_shift"):
         ParticleShifting(2.0, max_shift=2.0)
+    for bad in ("a", None, float("inf"), float("nan"), True):
+        with pytest.raises(ValueError, match="shifting coefficient must be"):
+            ParticleShifting(bad)
+    with pytest.raises(ValueError, match="viscosity nu must be a finite number"):
+        LaminarViscosity(float("inf"))

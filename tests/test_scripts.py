@@ -161,6 +161,16 @@ def test_validate_viscous_quick(tmp_path):
     assert all(abs(r["nu_eff"] / r["nu"] - 1) < 0.1 for r in data["shear"].values())
 
 
+@pytest.mark.parametrize("args, says", [(["--solver", "accel=multigrid"], "acceleration"),
+                                        (["--wall-distance", "nan"], "wall_distance"),
+                                        (["--solver", "oops"], "KEY=VALUE")])
+def test_hard_cases_refuses_bad_settings_in_one_line(tmp_path, args, says):
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "hard_cases.py"), "--quick", *args,
+                          "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 2 and says in out.stderr and "Traceback" not in out.stderr
+    assert not (tmp_path / "hard_cases.json").exists()
+
+
 def test_hard_cases_quick(tmp_path):
     """The coarse hard-case suite: every case with every source term, and no fluid particle lost
     or NaN anywhere; a run that cannot go on ends as a reported divergence, not a traceback. The
@@ -205,9 +215,18 @@ def test_speed_vs_error_quick(tmp_path):
     assert (tmp_path / "speed_vs_error_shear_wave.png").exists()
     data = json.loads((tmp_path / "speed_vs_error.json").read_text())
     assert len(data["rows"]) == 8 and "load_at_start" in data
+    # a rerun of another case into the same folder keeps the first case's rows
+    run_script("speed_vs_error.py", "--cases", "hydrostatic", "--quick", "--quiet", "--sources", "DI",
+               "--out", str(tmp_path))
+    cases = [r["case"] for r in json.loads((tmp_path / "speed_vs_error.json").read_text())["rows"]]
+    assert cases.count("shear_wave") == 8 and cases.count("hydrostatic") == 4
     mine = run_script("speed_vs_error.py", "--scene", "hydrostatic", "--set", "spacing=0.1", "--t-end", "0.05",
                       "--quick", "--quiet", "--sources", "DI", "--out", str(tmp_path / "mine"))
     assert "| hydrostatic |" in mine.stdout
     bad = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "speed_vs_error.py"), "--scene", "hydrostatic"],
                          capture_output=True, text=True, cwd=ROOT)
     assert bad.returncode != 0 and "--t-end" in bad.stderr
+    for args in (["--scene", "hydrostatic", "--t-end", "inf"], ["--scene", "nosuch", "--t-end", "1"]):
+        bad = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "speed_vs_error.py"), *args],
+                             capture_output=True, text=True, cwd=ROOT)
+        assert bad.returncode == 2 and "Traceback" not in bad.stderr and "error:" in bad.stderr, bad.stderr

@@ -646,6 +646,13 @@ def test_a_step_that_keeps_diverging_raises_its_own_error_naming_the_particle():
     assert issubclass(SimulationDiverged, ValueError)
     with pytest.raises(ValueError, match="max_retries must be an integer >= 0"):
         Simulation(make_scene("dam_break_2d", spacing=0.1), max_retries=-1)
+    for bad in (True, float("nan"), -0.1, "x"):
+        with pytest.raises(ValueError, match="wall_distance must lie in"):
+            Simulation(make_scene("dam_break_2d", spacing=0.1), wall_distance=bad)
+    sim = Simulation(make_scene("dam_break_2d", spacing=0.1))
+    with pytest.raises(ValueError, match="t_end must be a finite time"):
+        sim.run(float("inf"))  # not a run of no steps that ends "finished"
+    assert sim.step_count == 0
 
 
 @pytest.mark.parametrize("source", sorted(SOURCE_TERMS))

@@ -20,6 +20,17 @@ def check_choice(kind: str, name: str, valid: Iterable[str]) -> None:
         raise ValueError(f"unknown {kind} {name!r}; valid {plural} are: {', '.join(map(repr, valid))}")
 
 
+def check_number(name: str, value) -> float:
+    """``value`` as a float; a one-line error naming ``name`` unless it is a finite number."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if isinstance(value, bool) or not math.isfinite(v):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    return v
+
+
 def check_positive(name: str, value: float) -> float:
     """Raise unless ``value`` is a finite number > 0."""
     try:

@@ -158,7 +158,8 @@ class Simulation:
         if not (isinstance(max_retries, int) and not isinstance(max_retries, bool) and max_retries >= 0):
             raise ValueError(f"max_retries must be an integer >= 0, got {max_retries!r}")
         self.max_retries = max_retries
-        if not (isinstance(wall_distance, (int, float)) and 0 <= wall_distance < 1.1):
+        if not (isinstance(wall_distance, (int, float)) and not isinstance(wall_distance, bool)
+                and 0 <= wall_distance < 1.1):
             raise ValueError(f"wall_distance must lie in [0, 1.1) spacings, got {wall_distance!r}")
         self.wall_distance = float(wall_distance)
         self._constrained = 0
@@ -529,6 +530,8 @@ class Simulation:
         start). Observers get ``on_start`` and ``on_end``; ``callback(info)`` runs after each
         step. Returns the steps' :class:`StepInfo`."""
         t_end = float(t_end)
+        if not math.isfinite(t_end):
+            raise ValueError(f"t_end must be a finite time (s), got {t_end!r}")
         if not t_end > self.t:
             raise ValueError(f"t_end must be after the current time {self.t:g} s, got {t_end:g}")
         if land_every is not None and not land_every > 0:

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .._checks import check_number
 from . import register_force
 
 
@@ -51,7 +52,7 @@ class ParticleShifting:
 
     def __post_init__(self):
         for name in ("coefficient", "max_shift", "surface"):
-            object.__setattr__(self, name, float(getattr(self, name)))
+            object.__setattr__(self, name, check_number(f"shifting {name}", getattr(self, name)))
         if not 0 < self.coefficient <= 10:
             raise ValueError(f"shifting coefficient must lie in (0, 10], got {self.coefficient!r}")
         if not 0 < self.max_shift <= 0.5:

@@ -10,7 +10,7 @@ from typing import Optional
 
 import torch
 
-from .._checks import check_choice
+from .._checks import check_choice, check_number
 from . import register_force
 
 WALL_CONDITIONS = ("no-slip", "free-slip")
@@ -58,7 +58,7 @@ class LaminarViscosity:
     form: str = "morris"
 
     def __post_init__(self):
-        object.__setattr__(self, "nu", float(self.nu))
+        object.__setattr__(self, "nu", check_number("viscosity nu", self.nu))
         if not self.nu >= 0:
             raise ValueError(f"viscosity nu must be >= 0 m^2/s, got {self.nu!r}")
         check_choice("wall condition", self.walls, WALL_CONDITIONS)
@@ -95,7 +95,7 @@ class XSPH:
     factor: float
 
     def __post_init__(self):
-        object.__setattr__(self, "factor", float(self.factor))
+        object.__setattr__(self, "factor", check_number("XSPH factor", self.factor))
         if not 0 <= self.factor <= 1:
             raise ValueError(f"XSPH factor must lie in [0, 1], got {self.factor!r}")
 
