@@ -60,6 +60,7 @@ def run_torchsph(source, dt, args, tol_di=None, accel="jacobi", sums="compiled")
         + ("" if accel == "jacobi" else f" ({accel})") + ("" if compiled else " (sparse sums)"), dt=dt, fluid=scene.num_fluid, boundary=scene.num_boundary,
         ms_per_step=statistics.median(r.ms["total"] for r in rows),
         ms_neighbors=statistics.median(r.ms["neighbors"] for r in rows),
+        ms_kernel=statistics.median(r.ms["kernel"] for r in rows),
         ms_pressure=statistics.median(r.ms["pressure"] for r in rows),
         ms_per_iteration=pressure_ms / max(sum(iters), 1),
         iteration_gb_s=traffic / (solve_ms / max(sum(iters), 1) * 1e-3) / 1e9,
@@ -90,13 +91,15 @@ def bytes_per_iteration(num_particles, num_pairs, dim, dtype, compiled=False):
     input and the output once per particle. With the compiled sums it is two passes, each
     reading every pair's column index and d gradient components once and, per particle, the row
     pointer, the mass, the input and the output (the acceleration's d values, the rate's one).
-    The Jacobi update then reads and writes about eight vectors. Gathers at the column indices
-    are not charged."""
+    The second pass makes the Jacobi update in its row loop (the fused sweep), reading p, the
+    source, the inverse diagonal and 1/rho^2, a flag byte and the 8-byte scene index, and writing
+    the new p and p/rho^2. With the sparse products the update reads and writes about eight
+    vectors. Gathers at the column indices are not charged."""
     s = torch.tensor([], dtype=dtype).element_size()
     if compiled:
         per_pass = num_pairs * (4 + dim * s) + num_particles * (4 + s)
-        vectors = num_particles * s * (1 + dim) * 2  # accel: P in, a out; rate: a in, r out
-        return 2 * per_pass + vectors + 8 * num_particles * s
+        vectors = num_particles * s * (1 + 2 * dim)  # accel: P in, a out; sweep: a in
+        return 2 * per_pass + vectors + num_particles * (6 * s + 9)
     per_product = num_pairs * (s + 4) + num_particles * (4 + 2 * s)
     return 2 * dim * per_product + 8 * num_particles * s
 
@@ -179,16 +182,23 @@ def main(argv=None):
           f"particles, {args.steps} timed steps after {args.warmup} warm-up, torchsph {args.dtype} with "
           f"{torch.get_num_threads()} threads; load average at start {load:.2f}; memory bandwidth (copy) "
           f"{bandwidth:.1f} GB/s\n")
-    print("| dt (ms) | code | method | ms / step | neighbours ms | pressure ms | ms / iteration | iterations / step | "
-          "mean density error (%) | step vs SPlisHSPlasH | iteration vs SPlisHSPlasH |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| dt (ms) | code | method | ms / step | search ms | kernel ms | pressure ms | ms / iteration | "
+          "iterations / step | mean density error (%) | step vs SPlisHSPlasH | iteration vs SPlisHSPlasH | "
+          "search vs CompactNSearch |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in results:
         ref = next((a for a in results if a["code"] == "SPlisHSPlasH" and a["dt"] == r["dt"]), None)
         rs = f"{r['ms_per_step'] / ref['ms_per_step']:.2f}" if ref else "-"
         ri = f"{r['ms_per_iteration'] / ref['ms_per_iteration']:.2f}" if ref else "-"
+        rn = f"{r['ms_neighbors'] / ref['ms_neighbors']:.2f}" if ref else "-"
         its = " + ".join(f"{v:.2f}" for v in r["iterations_by_solve"].values())
+        kernel = f"{r['ms_kernel']:.1f}" if "ms_kernel" in r else "-"
         print(f"| {1e3 * r['dt']:g} | {r['code']} | {r['method']} | {r['ms_per_step']:.1f} | {r['ms_neighbors']:.1f} | "
-              f"{r['ms_pressure']:.1f} | {r['ms_per_iteration']:.2f} | {its} | {100 * r['density_error']:.4f} | {rs} | {ri} |")
+              f"{kernel} | {r['ms_pressure']:.1f} | {r['ms_per_iteration']:.2f} | {its} | "
+              f"{100 * r['density_error']:.4f} | {rs} | {ri} | {rn} |")
+    print("\nsearch ms: torchsph's neighbour search alone (the step's `neighbors` phase) and CompactNSearch's "
+          "(SPlisHSPlasH's neighbourhood-search timer); kernel ms: torchsph's kernel gradients and pair layout, "
+          "which SPlisHSPlasH computes inside its other phases.")
     print("\nOne pressure iteration against the memory bandwidth (its least traffic, bytes_per_iteration, over "
           "the time of the solves' Jacobi loops per iteration):")
     for r in results:

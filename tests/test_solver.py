@@ -499,6 +499,88 @@ def test_solver_config_from_dict():
     assert c.settings("PS").tol == 1e-3
 
 
+def _problem_of(sim, dt):
+    """The pressure problem of ``sim``'s next step: ``(operator, DI source, state)``."""
+    from torchsph.pressure import PressureProblem
+    from torchsph.context import PhaseTimer
+
+    nbrs, sums = sim._pairs()
+    rho = sim._density(sums)
+    ctx = sim._context(nbrs, sums, rho, dt)
+    v_star = sim.state.vel + dt * sim._nonpressure(ctx)
+    problem = PressureProblem(ctx, v_star, sim.config, {}, PhaseTimer(sim.device))
+    return problem.op, sim.rho0 - problem.predicted_density(v_star), ctx
+
+
+@pytest.mark.parametrize("norm", ["mean", "max"])
+@pytest.mark.parametrize("case", ["2d float64", "3d float32, rows over 3 threads"])
+def test_fused_jacobi_sweep_gives_the_torch_iteration(case, norm):
+    """The operator's fused sweep (csrc/pair_sums.c: the residual and the relaxed update in the
+    density-rate pass) gives relaxed_jacobi's torch iteration: the same iterations per scene,
+    the same pressures and residuals up to rounding, on a batch of free-surface scenes (clamped
+    rows) that converge after different numbers of iterations, from a warm start."""
+    from torchsph import _native
+
+    if _native.load() is None:
+        pytest.skip(f"no C library here: {_native.error()}")
+    threads = torch.get_num_threads()
+    if case.startswith("2d"):
+        scenes = [make_scene("dam_break_2d", spacing=0.05), make_scene("dam_break_2d", spacing=0.05, width=0.3, height=0.5)]
+        dtype, dt = torch.float64, 0.004
+    else:  # over 50k pairs: the rows split into 3 blocks, the first scene's rows over two of them
+        scenes = [make_scene("corner_dam_3d", spacing=0.08, block=1.4), make_scene("corner_dam_3d", spacing=0.08, block=0.8)]
+        dtype, dt = torch.float32, 0.004
+        torch.set_num_threads(3)
+    try:
+        sim = Simulation(scenes, source="DI", dt=dt, dtype=dtype)
+        for _ in range(3):
+            sim.step()
+        op, rhs, ctx = _problem_of(sim, dt)
+        if not case.startswith("2d"):
+            blocks = op.sums.csr._row_blocks()
+            assert len(blocks) == 3 and len(ctx.nbrs) > 50_000
+            assert int(ctx.batch[blocks[0][1]]) == 0  # a block boundary inside scene 0
+        st = sim.state
+        p0 = 0.5 * sim.buffers.warm["DI"]
+        tol = (1e-4 if dtype == torch.float64 else 3e-4) * (10 if norm == "max" else 1)
+        settings = JacobiSettings(tol=tol, norm=norm, max_iter=300)
+        runs = {}
+        for fused in (False, True):
+            runs[fused] = relaxed_jacobi(op.apply, op.diag, rhs, p0, settings, mask=st.fluid, batch=st.batch,
+                                         num_scenes=2, scale=sim.rho0, clamp=ctx.clamp, record_history=True,
+                                         sweep=op.sweep if fused else None)
+        (p_ref, ref), (p, got) = runs[False], runs[True]
+        assert op.sweep(p0, rhs, p0, st.fluid, ctx.clamp, st.batch, 2, norm == "max") is not None  # it does run
+        assert torch.equal(got.iterations, ref.iterations) and got.converged.all()
+        assert ref.iterations[0] != ref.iterations[1]  # one scene stops first, its rows frozen
+        eps = 1e-12 if dtype == torch.float64 else 2e-5
+        torch.testing.assert_close(p, p_ref, rtol=eps, atol=eps * float(p_ref.abs().max()))
+        torch.testing.assert_close(got.residual, ref.residual, rtol=10 * eps, atol=0)
+        torch.testing.assert_close(torch.stack(got.history), torch.stack(ref.history), rtol=10 * eps, atol=0)
+        assert float(p[ctx.clamp].min()) >= 0 and bool((p[~st.fluid] == 0).all())
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_compiled_diagonal_equals_the_sparse_products():
+    """The IISPH diagonal's ingredients (C_i, and the sum of the fluid senders' m_j |gradW_ij|^2)
+    as one compiled pass give the sparse products' diagonal and C."""
+    from torchsph import _native
+
+    if _native.load() is None:
+        pytest.skip(f"no C library here: {_native.error()}")
+    for dtype, eps in ((torch.float64, 1e-12), (torch.float32, 1e-5)):
+        sim = Simulation(make_scene("corner_dam_3d", spacing=0.1, block=0.6), dtype=dtype)
+        nbrs, sums = sim._pairs()
+        rho = sim._density(sums)
+        ref_sums = PairSums(nbrs, sums.mass, sums.gradW, compiled=False)
+        fl = sim.state.fluid.to(dtype)
+        assert sums.csr.compiled_diag(sums.gradW, sums.mass, sums.mass * fl) is not None
+        got, ref = IISPHOperator(sums, rho, sim.state.fluid, 0.004), IISPHOperator(ref_sums, rho, sim.state.fluid, 0.004)
+        torch.testing.assert_close(got.diag, ref.diag, rtol=eps, atol=eps * float(ref.diag.abs().max()))
+        torch.testing.assert_close(sums.C, ref_sums.C, rtol=eps, atol=eps * float(ref_sums.C.abs().max()))
+
+
 def test_csr_operator_equals_scatter_operator():
     scene, st, k, nb, rho, op = operator_setup()
     gw = ops.kernel_gradients(nb, k)

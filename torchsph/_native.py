@@ -1,5 +1,5 @@
 """The optional compiled inner loops: the cell-list search (``torchsph/csrc/cell_search.c``) and
-the two pair sums of the IISPH operator (``torchsph/csrc/pair_sums.c``).
+the pair sums of the IISPH operator with the fused Jacobi sweep (``torchsph/csrc/pair_sums.c``).
 
 Plain C, no Python or torch headers: they compile into one library in about a second with the
 system C compiler (``$CC``, else ``cc``) on first use, cached under ``$TORCHSPH_CACHE_DIR``
@@ -109,12 +109,14 @@ def load():
                 fn = getattr(lib, name)
                 fn.restype = i64
                 fn.argtypes = [ctypes.POINTER(Grid), p, p, real, i64, i64, p, p, p, p, p, p]
-            for kind in ("accel", "rate"):
+            args = {"accel": [p] * 6, "rate": [p] * 6, "diag": [p] * 7,
+                    "sweep": [p] * 11 + [ctypes.c_double, i64, p, p, p]}
+            for kind, head in args.items():
                 for real in ("f32", "f64"):
                     for d in (2, 3):
                         fn = getattr(lib, f"tsph_{kind}_{real}_{d}")
                         fn.restype = None
-                        fn.argtypes = [p, p, p, p, p, p, i64, i64]
+                        fn.argtypes = head + [i64, i64]
             _lib = lib
         except (OSError, RuntimeError, FileNotFoundError) as exc:
             _error = str(exc)

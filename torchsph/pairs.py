@@ -93,30 +93,74 @@ class PairCSR:
         """``out_i = sum_j w_ij x_j`` (``x [N]`` or ``[N, k]``)."""
         return self.mul(self.matrix(w), x)
 
-    def compiled(self, kind: str, grad: torch.Tensor, mass: torch.Tensor, x: torch.Tensor):
-        """The compiled pass ``kind`` (``"accel"`` or ``"rate"``, see ``csrc/pair_sums.c``) over
-        the pairs, or ``None`` where it cannot run (not the CPU, 64-bit indices, a dtype or
+    def _kernel(self, kind: str, grad: torch.Tensor, mass: torch.Tensor):
+        """The compiled pass ``kind`` of ``csrc/pair_sums.c`` for these kernel gradients and
+        sender weights, or ``None`` where it cannot run (not the CPU, 64-bit indices, a dtype or
         dimension it has no loop for, no C library)."""
         d = grad.shape[1] if grad.dim() == 2 else 0
-        shapes = (grad.shape[0] == self.col.numel() and mass.shape == (self.n,)
-                  and x.shape == ((self.n,) if kind == "accel" else (self.n, d)))
-        if (not shapes or self.col.dtype != torch.int32 or grad.device.type != "cpu" or d not in (2, 3)
-                or grad.dtype not in (torch.float32, torch.float64) or not (mass.dtype == x.dtype == grad.dtype)):
+        if (grad.shape[0] != self.col.numel() or mass.shape != (self.n,) or self.col.dtype != torch.int32
+                or grad.device.type != "cpu" or d not in (2, 3) or grad.dtype not in (torch.float32, torch.float64)
+                or mass.dtype != grad.dtype or not grad.is_contiguous() or not mass.is_contiguous()):
             return None
         lib = _native.load()
         if lib is None:
             return None
-        real = "f32" if grad.dtype == torch.float32 else "f64"
-        fn = getattr(lib, f"tsph_{kind}_{real}_{d}")
-        grad, mass, x = grad.contiguous(), mass.contiguous(), x.contiguous()
-        out = torch.empty((self.n, d) if kind == "accel" else (self.n,), dtype=grad.dtype)
-        args = [t.data_ptr() for t in (self.crow, self.col, grad, mass, x, out)]
+        return getattr(lib, f"tsph_{kind}_{'f32' if grad.dtype == torch.float32 else 'f64'}_{d}")
+
+    def _run(self, fn, args, per_block=None):
+        """``fn(*args, [per_block(k)], r0, r1)`` over the row blocks, one thread each."""
         blocks = self._row_blocks()
-        if len(blocks) == 1:
-            fn(*args, *blocks[0])
+        if per_block is None:
+            calls = [(*args, r0, r1) for r0, r1 in blocks]
         else:
-            list(_native.pool(len(blocks)).map(lambda rows: fn(*args, *rows), blocks))
+            calls = [(*args, *per_block(k), r0, r1) for k, (r0, r1) in enumerate(blocks)]
+        if len(calls) == 1:
+            fn(*calls[0])
+        else:
+            list(_native.pool(len(calls)).map(lambda a: fn(*a), calls))
+
+    def compiled(self, kind: str, grad: torch.Tensor, mass: torch.Tensor, x: torch.Tensor):
+        """The compiled pass ``kind`` (``"accel"`` or ``"rate"``, see ``csrc/pair_sums.c``) over
+        the pairs, or ``None`` where it cannot run (:meth:`_kernel`)."""
+        fn = self._kernel(kind, grad, mass)
+        d = grad.shape[1]
+        if fn is None or x.dtype != grad.dtype or x.shape != ((self.n,) if kind == "accel" else (self.n, d)):
+            return None
+        x = x.contiguous()
+        out = torch.empty((self.n, d) if kind == "accel" else (self.n,), dtype=grad.dtype)
+        self._run(fn, [t.data_ptr() for t in (self.crow, self.col, grad, mass, x, out)])
         return out
+
+    def compiled_diag(self, grad: torch.Tensor, mass: torch.Tensor, weight: torch.Tensor):
+        """``(C, g2)`` with ``C_i = sum_j mass_j grad_ij`` ``[N, d]`` and
+        ``g2_i = sum_j weight_j |grad_ij|^2`` ``[N]`` in one compiled pass, or ``None``."""
+        fn = self._kernel("diag", grad, mass)
+        if fn is None or weight.shape != mass.shape or weight.dtype != mass.dtype:
+            return None
+        weight = weight.contiguous()
+        C = torch.empty((self.n, grad.shape[1]), dtype=grad.dtype)
+        g2 = torch.empty(self.n, dtype=grad.dtype)
+        self._run(fn, [t.data_ptr() for t in (self.crow, self.col, grad, mass, weight, C, g2)])
+        return C, g2
+
+    def compiled_sweep(self, grad, mass, acc, p, rhs, inv, inv_rho2, flags, batch, dt2: float,
+                       use_max: bool, num_scenes: int):
+        """One fused Jacobi sweep (``sweep`` in ``csrc/pair_sums.c``) on the accelerations
+        ``acc`` of ``p``: ``(p', P' = p' inv_rho2, per-scene sum or max of |r| [B] in float64)``,
+        or ``None`` where it cannot run."""
+        fn = self._kernel("sweep", grad, mass)
+        vectors = (p, rhs, inv, inv_rho2)
+        if (fn is None or acc.shape != (self.n, grad.shape[1]) or acc.dtype != grad.dtype
+                or any(v.shape != (self.n,) or v.dtype != grad.dtype for v in vectors)
+                or flags.dtype != torch.uint8 or batch.dtype != torch.long):
+            return None
+        acc, p, rhs, inv, inv_rho2, flags, batch = (t.contiguous() for t in (acc, *vectors, flags, batch))
+        p_out, P_out = torch.empty_like(p), torch.empty_like(p)
+        err = torch.zeros((len(self._row_blocks()), num_scenes), dtype=torch.float64)
+        head = [t.data_ptr() for t in (self.crow, self.col, grad, mass, acc, p, rhs, inv, inv_rho2, flags, batch)]
+        tail = [p_out.data_ptr(), P_out.data_ptr()]
+        self._run(fn, head + [float(dt2), int(use_max)] + tail, per_block=lambda k: (err[k].data_ptr(),))
+        return p_out, P_out, (err.amax(0) if use_max else err.sum(0))
 
     def _row_blocks(self):
         """Row ranges with about equal numbers of pairs, one per thread (kept for the step)."""
@@ -265,11 +309,35 @@ class PairSums:
         out = self._compiled("rate", v)
         return out if out is not None else (self.C * v).sum(1) - self.grad_dot(v.contiguous())
 
-    def _compiled(self, kind: str, x: torch.Tensor):
-        if not (COMPILED_SUMS and self.compiled and self.csr is not None and self.gradW is not None):
+    def gradient_norms(self, weight: torch.Tensor):
+        """``(C, g2)``: :attr:`C` and ``g2_i = sum_j weight_j |gradW_ij|^2`` ``[N]`` (the
+        ingredients of the IISPH diagonal), one compiled pass where it runs."""
+        if self.uses_compiled(weight):
+            out = self.csr.compiled_diag(self.gradW, self.mass, weight)
+            if out is not None:
+                self._C = out[0]
+                return out
+        return self.C, self.sum((self.gradW * self.gradW).sum(1), weight)
+
+    def jacobi_sweep(self, acc, p, rhs, inv, inv_rho2, flags, batch, dt2: float, use_max: bool, num_scenes: int):
+        """The fused Jacobi sweep of :meth:`PairCSR.compiled_sweep` on this step's pairs, or
+        ``None`` where the compiled passes do not run (then the caller iterates in torch)."""
+        if not self.uses_compiled(acc, p, rhs):
             return None
-        if torch.is_grad_enabled() and any(t.requires_grad for t in (x, self.gradW, self.mass)):
-            return None  # the compiled passes have no backward: the sparse products keep the graph
+        return self.csr.compiled_sweep(self.gradW, self.mass, acc, p, rhs, inv, inv_rho2, flags, batch, dt2,
+                                       use_max, num_scenes)
+
+    def uses_compiled(self, *inputs: torch.Tensor) -> bool:
+        """Whether the compiled passes are wanted for sums of ``inputs``: the ``"csr"`` layout
+        with the kernel gradients, compiled sums on, and no autograd graph to keep (the passes
+        have no backward, so the sparse products keep the graph)."""
+        if not (COMPILED_SUMS and self.compiled and self.csr is not None and self.gradW is not None):
+            return False
+        return not (torch.is_grad_enabled() and any(t.requires_grad for t in (*inputs, self.gradW, self.mass)))
+
+    def _compiled(self, kind: str, x: torch.Tensor):
+        if not self.uses_compiled(x):
+            return None
         return self.csr.compiled(kind, self.gradW, self.mass, x)
 
     def velocity_gradient(self, v: torch.Tensor, rho: torch.Tensor, weight: Optional[torch.Tensor] = None):

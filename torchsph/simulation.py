@@ -351,7 +351,9 @@ class Simulation:
         if self._motions:
             self._move_walls(dt, positions=False)
         with timer("neighbors"):
-            nbrs, sums = self._pairs()
+            nbrs = self._neighbors()
+        with timer("kernel"):
+            sums = self._pair_sums(nbrs)
         with timer("density"):
             rho = self._density(sums)
         ctx = self._context(nbrs, sums, rho, dt)
@@ -447,12 +449,19 @@ class Simulation:
             )
 
     def _pairs(self):
-        """The step's pair list (fluid receivers only: static walls need no sums of their own)
-        and its pair sums, with the kernel gradients and, for ``"csr"``, the CSR matrices."""
+        """The step's pair list and its pair sums (:meth:`_neighbors`, :meth:`_pair_sums`)."""
+        nbrs = self._neighbors()
+        return nbrs, self._pair_sums(nbrs)
+
+    def _neighbors(self):
+        """The step's pair list (fluid receivers only: static walls need no sums of their own)."""
         st = self.state
-        nbrs = find_neighbors(st.pos, self.kernel.support, batch=st.batch, domain=self.domain,
+        return find_neighbors(st.pos, self.kernel.support, batch=st.batch, domain=self.domain,
                               receivers=st.fluid, backend=self.neighbor_backend)
-        return nbrs, PairSums(nbrs, st.mass, kernel_gradients(nbrs, self.kernel), backend=self.operator)
+
+    def _pair_sums(self, nbrs):
+        """The pair sums of ``nbrs``, with the kernel gradients and, for ``"csr"``, the CSR layout."""
+        return PairSums(nbrs, self.state.mass, kernel_gradients(nbrs, self.kernel), backend=self.operator)
 
     def _density(self, sums) -> torch.Tensor:
         rho = sums.density(self.kernel)

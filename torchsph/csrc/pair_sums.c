@@ -1,4 +1,4 @@
-/* The two pair sums of one IISPH operator application, each one pass over the CSR pair list.
+/* The pair sums of the IISPH operator, each one pass over the CSR pair list.
  *
  * The pair list is the step's PairCSR (torchsph/pairs.py): receiver rows, row pointers crow[n + 1]
  * and sender columns col[E] (32-bit), the kernel gradients gradW[E, d] row-major, the sender
@@ -8,6 +8,15 @@
  *
  *   accel:  a_i = -sum_j m_j (P_i + P_j) gradW_ij            (P = p / rho^2, 0 on wall rows)
  *   rate:   r_i =  sum_j m_j (v_i - v_j) . gradW_ij
+ *   diag:   C_i = sum_j m_j gradW_ij,  g2_i = sum_j w_j |gradW_ij|^2     (w: the fluid senders' m)
+ *   sweep:  the rate pass of A p = dt^2 rate(a) on the accelerations a of the pass before, and in
+ *           the same row loop the relaxed Jacobi update of the solve (torchsph/pressure/jacobi.py):
+ *             r_i = rhs_i - (A p)_i
+ *             p'_i = p_i + inv_i r_i    (inv_i = omega / a_ii; clamp rows: max(p'_i, 0))
+ *             P'_i = p'_i / rho_i^2     (the next accel pass's input)
+ *             e_i = |r_i|, 0 off the unknowns and on a clamp row at p_i <= 0 with r_i > 0
+ *           and each scene's sum (or max) of e_i into err[b] (one err array per call; batch
+ *           sorted, as the particle state keeps it)
  *
  * The dimension d (2 or 3) is part of each function's name. One call handles the rows [r0, r1), so a pool of threads splits the rows between them; the
  * sum over a row's pairs runs in the pair order, so the result does not depend on the split.
@@ -46,6 +55,70 @@
         }                                                                                          \
     }
 
+#define DIAG(NAME, REAL, d)                                                                        \
+    void NAME(const int32_t *crow, const int32_t *col, const REAL *grad, const REAL *mass,        \
+              const REAL *wf, REAL *C, REAL *g2, int64_t r0, int64_t r1) {                        \
+        for (int64_t i = r0; i < r1; ++i) {                                                        \
+            REAL acc[3] = {0, 0, 0}, q = 0;                                                        \
+            for (int64_t e = crow[i]; e < crow[i + 1]; ++e) {                                      \
+                const int64_t j = col[e];                                                          \
+                const REAL *gr = grad + e * d;                                                     \
+                REAL n2 = 0;                                                                       \
+                for (int64_t a = 0; a < d; ++a) {                                                  \
+                    acc[a] += mass[j] * gr[a];                                                     \
+                    n2 += gr[a] * gr[a];                                                           \
+                }                                                                                  \
+                q += wf[j] * n2;                                                                   \
+            }                                                                                      \
+            for (int64_t a = 0; a < d; ++a) C[i * d + a] = acc[a];                                 \
+            g2[i] = q;                                                                             \
+        }                                                                                          \
+    }
+
+/* flags: bit 0 the row is an unknown (fluid, nonzero diagonal), bit 1 it is clamped (p >= 0) */
+#define SWEEP(NAME, REAL, d)                                                                       \
+    void NAME(const int32_t *crow, const int32_t *col, const REAL *grad, const REAL *mass,        \
+              const REAL *acc, const REAL *p, const REAL *rhs, const REAL *inv,                   \
+              const REAL *inv_rho2, const uint8_t *flags, const int64_t *batch, double dt2,      \
+              int64_t use_max, REAL *p_out, REAL *P_out, double *err, int64_t r0, int64_t r1) {   \
+        /* each scene's sum builds up in a local (batch is sorted), written once per scene:     \
+           no store per row into err, which other threads' err arrays may share a line with */  \
+        int64_t b = r0 < r1 ? batch[r0] : 0;                                                       \
+        double eb = 0;                                                                             \
+        for (int64_t i = r0; i < r1; ++i) {                                                        \
+            const REAL *ai = acc + i * d;                                                          \
+            REAL s = 0;                                                                            \
+            for (int64_t e = crow[i]; e < crow[i + 1]; ++e) {                                      \
+                const int64_t j = col[e];                                                          \
+                const REAL *aj = acc + j * d;                                                      \
+                REAL dot = 0;                                                                      \
+                for (int64_t a = 0; a < d; ++a) dot += (ai[a] - aj[a]) * grad[e * d + a];          \
+                s += mass[j] * dot;                                                                \
+            }                                                                                      \
+            const REAL Ap = (REAL)dt2 * s;                                                         \
+            const REAL r = rhs[i] - Ap;                                                            \
+            const uint8_t f = flags[i];                                                            \
+            REAL pn = p[i];                                                                        \
+            double ei = 0;                                                                         \
+            if (f & 1) {                                                                           \
+                ei = r < 0 ? -r : r;                                                               \
+                if ((f & 2) && p[i] <= 0 && r > 0) ei = 0;                                         \
+                pn = p[i] + inv[i] * r;                                                            \
+                if ((f & 2) && pn < 0) pn = 0;                                                     \
+            }                                                                                      \
+            p_out[i] = pn;                                                                         \
+            P_out[i] = pn * inv_rho2[i];                                                           \
+            if (batch[i] != b) {                                                                   \
+                err[b] = eb;                                                                       \
+                b = batch[i];                                                                      \
+                eb = 0;                                                                            \
+            }                                                                                      \
+            if (use_max) { if (ei > eb) eb = ei; }                                                 \
+            else eb += ei;                                                                         \
+        }                                                                                          \
+        if (r0 < r1) err[b] = eb;                                                                  \
+    }
+
 /* the dimension is a compile-time constant, so the inner loops unroll */
 ACCEL(tsph_accel_f32_2, float, 2)
 ACCEL(tsph_accel_f32_3, float, 3)
@@ -55,3 +128,11 @@ RATE(tsph_rate_f32_2, float, 2)
 RATE(tsph_rate_f32_3, float, 3)
 RATE(tsph_rate_f64_2, double, 2)
 RATE(tsph_rate_f64_3, double, 3)
+DIAG(tsph_diag_f32_2, float, 2)
+DIAG(tsph_diag_f32_3, float, 3)
+DIAG(tsph_diag_f64_2, double, 2)
+DIAG(tsph_diag_f64_3, double, 3)
+SWEEP(tsph_sweep_f32_2, float, 2)
+SWEEP(tsph_sweep_f32_3, float, 3)
+SWEEP(tsph_sweep_f64_2, double, 2)
+SWEEP(tsph_sweep_f64_3, double, 3)

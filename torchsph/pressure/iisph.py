@@ -37,9 +37,11 @@ class IISPHOperator:
         self.fluid = fluid
         fl = fluid.to(rho.dtype)
         self.inv_rho2 = fl / (rho * rho)  # 1 / rho_i^2 on fluid rows, 0 on boundary rows
-        gradW, mass = sums.gradW, sums.mass
-        g2 = sums.sum((gradW * gradW).sum(1), mass * fl)  # sum_{j fluid} m_j |gradW_ij|^2
-        self.diag = -(self.dt**2) * self.inv_rho2 * ((sums.C * sums.C).sum(1) + mass * g2)
+        mass = sums.mass
+        C, g2 = sums.gradient_norms(mass * fl)  # g2_i = sum_{j fluid} m_j |gradW_ij|^2
+        self.diag = -(self.dt**2) * self.inv_rho2 * ((C * C).sum(1) + mass * g2)
+        self._flags = None  # (valid, clamp, flags) of the solve sweeping now
+        self._next = None  # (p', P' = p' / rho^2) of the last sweep
 
     def acceleration(self, p: torch.Tensor) -> torch.Tensor:
         """``a^p_i`` ``[N, d]`` (0 on boundary rows: boundary particles carry no pressure)."""
@@ -52,3 +54,24 @@ class IISPHOperator:
     def apply(self, p: torch.Tensor) -> torch.Tensor:
         """``A p``: the density change in one step caused by the pressure accelerations of ``p``."""
         return self.dt**2 * self.density_rate(self.acceleration(p))
+
+    def sweep(self, p, rhs, inv, valid, clamp, batch, num_scenes: int, use_max: bool):
+        """One relaxed-Jacobi iteration fused into the operator's two passes (the ``sweep`` of
+        :func:`~torchsph.pressure.relaxed_jacobi`): ``(p', per-scene sum or max of |r| [B])``,
+        or ``None`` where the compiled passes do not run. The second pass, the density rate
+        of the accelerations, makes the update in the same loop over the rows, and leaves
+        ``p' / rho^2`` for the next iteration's first pass."""
+        if not self.sums.uses_compiled(p, rhs):
+            return None
+        if self._flags is None or self._flags[0] is not valid or self._flags[1] is not clamp:
+            flags = valid.to(torch.uint8)
+            if clamp is not None:
+                flags = flags | (clamp.to(torch.uint8) << 1)
+            self._flags = (valid, clamp, flags)
+        P = self._next[1] if self._next is not None and self._next[0] is p else p * self.inv_rho2
+        out = self.sums.jacobi_sweep(self.sums.pressure_acceleration(P), p, rhs, inv, self.inv_rho2,
+                                     self._flags[2], batch, self.dt**2, use_max, num_scenes)
+        if out is None:
+            return None
+        self._next = (out[0], out[1])
+        return out[0], out[2]

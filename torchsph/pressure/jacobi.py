@@ -82,6 +82,7 @@ def relaxed_jacobi(
     scale: float = 1.0,
     clamp: Optional[torch.Tensor] = None,
     record_history: bool = False,
+    sweep: Optional[Callable] = None,
 ):
     """Solve ``A p = rhs`` on the rows in ``mask`` with ``p <- p + omega (rhs - A p) / diag``.
 
@@ -94,6 +95,13 @@ def relaxed_jacobi(
         scale: the residual is measured as ``mean (or max, settings.norm) over mask of |r_i| / scale``.
         clamp: rows ``[N]`` constrained to ``p >= 0`` (free surface). A clamped row at ``p = 0``
             whose residual asks for a negative value (``r_i > 0``) counts as converged (0).
+        sweep: optionally, one plain iteration in a single call, for operators that can fuse it
+            into their own passes: ``sweep(p, rhs, inv, valid, clamp, batch, num_scenes,
+            use_max)`` returns ``(p', e)``, where ``p'`` is the clamped update
+            ``p + inv (rhs - A p)`` on the ``valid`` rows (``p`` elsewhere), ``inv = omega /
+            diag``, and ``e [B]`` each scene's sum (``use_max``: max) of the ``|r_i|`` this
+            function counts; or ``None``, and the iteration runs in torch. Not used with
+            ``accel="chebyshev"``. It must give this function's results (tested).
     Returns:
         ``(p, SolveInfo)``.
     """
@@ -114,23 +122,34 @@ def relaxed_jacobi(
         weight = torch.ones(num_scenes, dtype=p.dtype, device=p.device)
         rho = torch.full((num_scenes,), settings.chebyshev_rho, dtype=p.dtype, device=p.device)
         err_delay = None
+    use_max = settings.norm == "max"
     while True:
-        r = rhs - apply_A(p)
-        err_i = torch.where(valid, r.abs(), torch.zeros_like(r))
-        if clamp is not None:
-            err_i = torch.where(clamp & (p <= 0) & (r > 0), torch.zeros_like(err_i), err_i)
-        if settings.norm == "mean":
-            err = scatter_sum(err_i, batch, num_scenes) / count
+        fused = None if chebyshev or sweep is None else sweep(p, rhs, inv, valid, clamp, batch, num_scenes, use_max)
+        if fused is not None:
+            p_next, err = fused
+            err = err.to(p.dtype) / (scale if use_max else count)
         else:
-            err = err_i.new_zeros(num_scenes).scatter_reduce(0, batch, err_i, "amax") / scale
+            r = rhs - apply_A(p)
+            err_i = torch.where(valid, r.abs(), torch.zeros_like(r))
+            if clamp is not None:
+                err_i = torch.where(clamp & (p <= 0) & (r > 0), torch.zeros_like(err_i), err_i)
+            if use_max:
+                err = err_i.new_zeros(num_scenes).scatter_reduce(0, batch, err_i, "amax") / scale
+            else:
+                err = scatter_sum(err_i, batch, num_scenes) / count
         if initial is None:
             initial = err
         if record_history:
             history.append(err)
         done = ((err <= settings.tol) & (iterations >= settings.min_iter)) | (iterations >= settings.max_iter)
         active = active & ~done
-        if not bool(active.any()):  # the one sync per iteration
+        still = int(active.sum())  # the one sync per iteration
+        if still == 0:
             break
+        if fused is not None:  # p_next is p on the rows that are not unknowns
+            p = p_next if still == num_scenes else torch.where(active[batch], p_next, p)
+            iterations += active.long()
+            continue
         update = active[batch] & valid
         p_new = p + inv * r
         if chebyshev:

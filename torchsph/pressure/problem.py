@@ -64,7 +64,7 @@ class PressureProblem:
             p0 = factor * prev
         p, info = relaxed_jacobi(
             self.op.apply, self.op.diag, rhs, p0, spec.jacobi, mask=fluid, batch=b, num_scenes=ctx.num_scenes,
-            scale=self.rho0, clamp=ctx.clamp, record_history=self.record_history,
+            scale=self.rho0, clamp=ctx.clamp, record_history=self.record_history, sweep=self.op.sweep,
         )
         self.warm[name] = p
         return p, info
