@@ -105,15 +105,17 @@ def _cli_generate():
 
 
 def run_case(name):
-    """Case ``name`` on the sparse-product sums: the compiled ones (tested equal to rounding in
-    test_ops.py) exist only where a C compiler does, and the stored bits must hold everywhere."""
-    from torchsph import pairs
+    """Case ``name`` on the sparse-product sums and the torch kernels: the compiled passes
+    (tested equal to rounding in test_ops.py, test_kernels.py and test_solver.py) exist only where
+    a C compiler does, and the stored bits must hold everywhere."""
+    from torchsph import kernels, pairs
 
-    saved, pairs.COMPILED_SUMS = pairs.COMPILED_SUMS, False
+    saved = pairs.COMPILED_SUMS, kernels.COMPILED_KERNELS
+    pairs.COMPILED_SUMS = kernels.COMPILED_KERNELS = False
     try:
         return _cases()[name]()
     finally:
-        pairs.COMPILED_SUMS = saved
+        pairs.COMPILED_SUMS, kernels.COMPILED_KERNELS = saved
 
 
 def names():

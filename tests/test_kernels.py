@@ -86,6 +86,37 @@ def test_closed_form_gradient_factor_equals_dW_over_r(name, dim, dtype):
 
 @pytest.mark.parametrize("name", KERNEL_NAMES)
 @pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_values_and_gradients_equal_the_torch_methods(name, dim, dtype):
+    """values_and_gradients: the compiled pass (csrc/kernels.c) of the kernels that have one
+    gives W and grad W of the torch methods up to rounding, on pairs inside, at and beyond the
+    support and at r = 0, split over threads; where it cannot run (an autograd graph, no loop)
+    the torch methods run. The kernel registry drives it: a kernel without a loop runs in torch."""
+    from torchsph import _native
+
+    kernel = get_kernel(name, dim, h=0.3)
+    g = torch.Generator().manual_seed(1)
+    n = 120_000  # over the size at which the pairs split over threads
+    r_ij = (torch.rand(n, dim, generator=g, dtype=torch.float64) * 2 - 1).to(dtype) * 0.5
+    r_ij[:3] = 0.0  # coincident points
+    r_ij[3] = 0.0
+    r_ij[3, 0] = kernel.support  # on the support's edge
+    r = r_ij.norm(dim=1)
+    W, grad = kernel.values_and_gradients(r_ij, r)
+    eps = 1e-6 if dtype == torch.float32 else 1e-13
+    torch.testing.assert_close(W, kernel.W(r), rtol=eps, atol=eps * float(kernel.W(r).abs().max()))
+    ref = kernel.grad(r_ij, r)
+    torch.testing.assert_close(grad, ref, rtol=eps, atol=eps * float(ref.abs().max()))
+    assert bool((grad[:3] == 0).all()) and float(W[3]) == 0 and bool((grad[3] == 0).all())
+    if kernel.compiled_kind is not None and _native.load() is not None:
+        assert kernel._compiled(r_ij, r) is not None  # the compiled pass is what ran
+    leaf = r_ij.clone().requires_grad_(True)
+    _, g_graph = kernel.values_and_gradients(leaf, leaf.norm(dim=1))
+    assert g_graph.grad_fn is not None  # a graph to keep: the torch methods
+
+
+@pytest.mark.parametrize("name", KERNEL_NAMES)
+@pytest.mark.parametrize("dim", [2, 3])
 def test_compact_support_and_shape(name, dim):
     kernel = get_kernel(name, dim, h=0.2)
     r = torch.linspace(0, 3 * kernel.support, 1001, dtype=torch.float64)

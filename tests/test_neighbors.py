@@ -209,6 +209,9 @@ def test_compiled_equals_pure_torch_bit_for_bit(dtype, case):
         for name in ("i", "j", "r_ij"):
             assert torch.equal(getattr(a, name), getattr(b, name)), (name, sub)
         torch.testing.assert_close(a.distance, b.distance, rtol=2 * torch.finfo(dtype).eps, atol=0)
+        # the counts the compiled search hands on (the CSR layout's row lengths) are the pairs'
+        assert "_counts" in b.__dict__ and torch.equal(b.counts(), torch.bincount(b.i, minlength=pos.shape[0]))
+        assert b.sorted_by_receiver() and a.sorted_by_receiver()
 
 
 def test_compiled_threads_do_not_change_the_result():

@@ -1,12 +1,13 @@
-"""The optional compiled inner loops: the cell-list search (``torchsph/csrc/cell_search.c``) and
-the pair sums of the IISPH operator with the fused Jacobi sweep (``torchsph/csrc/pair_sums.c``).
+"""The optional compiled inner loops: the cell-list search (``torchsph/csrc/cell_search.c``), the
+kernel values and gradients of the pairs (``torchsph/csrc/kernels.c``) and the pair sums of the
+IISPH operator with the fused Jacobi sweep (``torchsph/csrc/pair_sums.c``).
 
 Plain C, no Python or torch headers: they compile into one library in about a second with the
 system C compiler (``$CC``, else ``cc``) on first use, cached under ``$TORCHSPH_CACHE_DIR``
 (default ``~/.cache/torchsph``) by a hash of their sources and flags, and called through
 :mod:`ctypes`, which releases the GIL, so a pool of threads runs them in parallel. Where no compiler works, or
-``TORCHSPH_NO_COMPILE=1`` is set, :func:`load` returns ``None``: the search stays pure torch and
-the operator sums stay sparse products.
+``TORCHSPH_NO_COMPILE=1`` is set, :func:`load` returns ``None``: the search and the kernels stay
+pure torch and the operator sums stay sparse products.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import tempfile
 import threading
 from typing import Optional
 
-_SOURCES = [os.path.join(os.path.dirname(__file__), "csrc", name) for name in ("cell_search.c", "pair_sums.c")]
+_SOURCES = [os.path.join(os.path.dirname(__file__), "csrc", name) for name in ("cell_search.c", "pair_sums.c", "kernels.c")]
 _FLAGS = ["-O3", "-fPIC", "-shared", "-std=c99", "-ffp-contract=off", "-fno-math-errno"]
 
 _lock = threading.Lock()
@@ -117,6 +118,11 @@ def load():
                         fn = getattr(lib, f"tsph_{kind}_{real}_{d}")
                         fn.restype = None
                         fn.argtypes = head + [i64, i64]
+            for real in ("f32", "f64"):
+                for d in (2, 3):
+                    fn = getattr(lib, f"tsph_kernel_{real}_{d}")
+                    fn.restype = None
+                    fn.argtypes = [p, p, i64, ctypes.c_double, ctypes.c_double, p, p, i64, i64]
             _lib = lib
         except (OSError, RuntimeError, FileNotFoundError) as exc:
             _error = str(exc)
@@ -141,3 +147,18 @@ def pool(threads: int):
 def error() -> Optional[str]:
     """Why :func:`load` returned ``None`` (after it has been called)."""
     return _error
+
+
+def run_split(fn, head, total: int, tail=(), min_size: int = 50_000) -> None:
+    """``fn(*head, start, end, *tail)`` over ``[0, total)`` split into one range per torch
+    thread (a single call below ``min_size``, where a thread handoff costs more than it saves)."""
+    import torch
+
+    threads = max(1, torch.get_num_threads()) if total >= min_size else 1
+    bounds = [total * k // threads for k in range(threads + 1)]
+    calls = [(*head, a, b, *tail) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    if len(calls) <= 1:
+        for c in calls:
+            fn(*c)
+        return
+    list(pool(len(calls)).map(lambda c: fn(*c), calls))

@@ -10,14 +10,18 @@ times ``dW``). New kernels are added with :func:`register_kernel` and are then p
 from __future__ import annotations
 
 import math
-from typing import Callable, Type
+from typing import Callable, Optional, Type
 
 import torch
 
+from . import _native
 from ._checks import check_dim, check_positive
 from ._registry import Registry
 
 KERNELS = Registry("kernel")
+# the compiled pass (csrc/kernels.c) for the kernels that have one, on the CPU where it builds;
+# False: the torch methods everywhere (the reference, the same on every machine)
+COMPILED_KERNELS = True
 
 
 def register_kernel(name: str) -> Callable[[Type["Kernel"]], Type["Kernel"]]:
@@ -78,6 +82,33 @@ class Kernel:
         """
         return r_ij * self.dW_over_r(r).unsqueeze(-1)
 
+    compiled_kind: Optional[int] = None  # the kernel's loop in csrc/kernels.c, if it has one
+
+    def values_and_gradients(self, r_ij: torch.Tensor, r: torch.Tensor, compiled: bool = True):
+        """``(W(r) [E], grad(r_ij, r) [E, d])`` of a pair list. For a kernel with a compiled
+        loop (``compiled_kind``), on the CPU, in float32 or float64 and without an autograd
+        graph to keep, one compiled pass over the pairs computes both (equal to the torch
+        methods up to rounding, tested); otherwise, or with ``compiled=False`` or
+        :data:`COMPILED_KERNELS` off, the torch methods."""
+        out = self._compiled(r_ij, r) if compiled and COMPILED_KERNELS else None
+        return out if out is not None else (self.W(r), self.grad(r_ij, r))
+
+    def _compiled(self, r_ij: torch.Tensor, r: torch.Tensor):
+        d = r_ij.shape[1] if r_ij.dim() == 2 else 0
+        if (self.compiled_kind is None or r_ij.device.type != "cpu" or d not in (2, 3) or r.shape != r_ij.shape[:1]
+                or r_ij.dtype not in (torch.float32, torch.float64) or r.dtype != r_ij.dtype
+                or (torch.is_grad_enabled() and (r_ij.requires_grad or r.requires_grad))):
+            return None
+        lib = _native.load()
+        if lib is None:
+            return None
+        fn = getattr(lib, f"tsph_kernel_{'f32' if r_ij.dtype == torch.float32 else 'f64'}_{d}")
+        r_ij, r = r_ij.contiguous(), r.contiguous()
+        W, grad = torch.empty_like(r), torch.empty_like(r_ij)
+        _native.run_split(fn, (r_ij.data_ptr(), r.data_ptr(), self.compiled_kind, self.h, self.norm,
+                               W.data_ptr(), grad.data_ptr()), r.shape[0])
+        return W, grad
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}(dim={self.dim}, h={self.h:g})"
 
@@ -85,6 +116,8 @@ class Kernel:
 @register_kernel("cubic_spline")
 class CubicSpline(Kernel):
     """Cubic B-spline (M4) kernel, support ``2h`` (Monaghan 1992; Monaghan & Lattanzio 1985)."""
+
+    compiled_kind = 0
 
     @staticmethod
     def sigma(dim: int) -> float:
@@ -113,6 +146,8 @@ class CubicSpline(Kernel):
 @register_kernel("wendland_c2")
 class WendlandC2(Kernel):
     """Wendland C2 kernel, support ``2h`` (Wendland 1995; Dehnen & Aly 2012)."""
+
+    compiled_kind = 1
 
     @staticmethod
     def sigma(dim: int) -> float:

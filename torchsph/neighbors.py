@@ -59,12 +59,30 @@ class Neighbors:
 
     def counts(self) -> torch.Tensor:
         """Number of neighbours of each particle ``[N]`` (self not included); computed once per
-        ``i`` tensor, so the CSR layout and the step statistics share it."""
+        ``i`` tensor (or given by the search that made it), so the CSR layout and the step
+        statistics share it."""
         cached = self.__dict__.get("_counts")
         if cached is None or cached[0] is not self.i:
             cached = (self.i, torch.bincount(self.i, minlength=self.num_nodes))
             self.__dict__["_counts"] = cached
         return cached[1]
+
+    def sorted_by_receiver(self) -> bool:
+        """Whether ``i`` is sorted (as :func:`find_neighbors` returns it; checked otherwise)."""
+        if self.__dict__.get("_sorted") is self.i:
+            return True
+        ok = self.i.numel() < 2 or bool((self.i[1:] >= self.i[:-1]).all())
+        if ok:
+            self.__dict__["_sorted"] = self.i
+        return ok
+
+    def _known(self, counts: Optional[torch.Tensor] = None) -> "Neighbors":
+        """Record what the search that made these pairs knows: sorted by receiver, and (if
+        given) the neighbour count of each particle ``[N]``."""
+        self.__dict__["_sorted"] = self.i
+        if counts is not None:
+            self.__dict__["_counts"] = (self.i, counts)
+        return self
 
     def select(self, mask: torch.Tensor) -> "Neighbors":
         """The pairs where ``mask [E]`` is true (order kept)."""
@@ -351,7 +369,9 @@ def _cell_list_compiled(pos, radius, batch, domain, receivers=None, *, sub: int 
     dist = torch.empty(total, dtype=pos.dtype)
     if total:
         run_all(None, offsets.data_ptr(), i.data_ptr(), j.data_ptr(), r_ij.data_ptr(), dist.data_ptr())
-    return Neighbors(i, j, r_ij, dist, n, radius)
+    if receivers is not None:
+        counts = torch.zeros(n, dtype=torch.long).index_copy_(0, receivers, counts)
+    return Neighbors(i, j, r_ij, dist, n, radius)._known(counts)
 
 
 _WARNED = []

@@ -54,7 +54,7 @@ class PairCSR:
 
     def __init__(self, nbrs: Neighbors):
         i, j, n = nbrs.i, nbrs.j, nbrs.num_nodes
-        if i.numel() > 1 and not bool((i[1:] >= i[:-1]).all()):
+        if not nbrs.sorted_by_receiver():
             raise ValueError("PairCSR needs pairs sorted by receiver i (as find_neighbors returns them)")
         # 32-bit indices on the CPU where they fit (MKL takes them; less to read per product);
         # 64-bit elsewhere
@@ -201,11 +201,19 @@ class PairSums:
         csr: a :class:`PairCSR` of ``nbrs`` to share (built here for ``"csr"`` if not given).
         compiled: with ``"csr"``, run the IISPH operator's two sums as compiled passes where
             they can run (the module docstring); ``False``: always the sparse products.
+        kernel: the step's kernel: its values ``W_ij`` (:meth:`kernel_values`) and, unless
+            ``gradW`` is given, its gradients are computed here, together
+            (:meth:`torchsph.kernels.Kernel.values_and_gradients`).
     """
 
     def __init__(self, nbrs: Neighbors, mass: torch.Tensor, gradW: Optional[torch.Tensor] = None, *,
-                 backend: str = "csr", csr: Optional[PairCSR] = None, compiled: bool = True):
+                 backend: str = "csr", csr: Optional[PairCSR] = None, compiled: bool = True, kernel=None):
         check_choice("pair-sum backend", backend, BACKENDS)
+        self._W = None
+        if kernel is not None:
+            W, grad = kernel.values_and_gradients(nbrs.r_ij, nbrs.distance, compiled=compiled)
+            self._W = (kernel, W)
+            gradW = grad if gradW is None else gradW
         self.nbrs, self.mass, self.gradW, self.backend = nbrs, mass, gradW, backend
         self.compiled = compiled
         self.i, self.j, self.n = nbrs.i, nbrs.j, nbrs.num_nodes
@@ -294,9 +302,16 @@ class PairSums:
         return scatter_sum(mw[self.j].view(-1, 1, 1) * outer, self.i, self.n)
 
     # ----------------------------------------------------------------------- SPH operators
+    def kernel_values(self, kernel) -> torch.Tensor:
+        """``W_ij`` per pair ``[E]`` of ``kernel``: the values computed with the gradients where
+        this is the kernel the sums were built with, else evaluated now."""
+        if self._W is not None and self._W[0] is kernel:
+            return self._W[1]
+        return kernel.W(self.nbrs.distance)
+
     def density(self, kernel) -> torch.Tensor:
         """``rho_i = m_i W(0) + sum_j m_j W_ij`` ``[N]`` (self term plus all neighbours)."""
-        return self.mass * kernel.W0() + self.sum(kernel.W(self.nbrs.distance))
+        return self.mass * kernel.W0() + self.sum(self.kernel_values(kernel))
 
     def pressure_acceleration(self, P: torch.Tensor) -> torch.Tensor:
         """``a^p_i = -sum_j m_j (P_i + P_j) gradW_ij`` ``[N, d]`` with ``P = p / rho^2``

@@ -17,7 +17,7 @@ from .diagnostics import StepInfo
 from .kernels import get_kernel
 from .neighbors import find_neighbors
 from .observers import check_observer, notify, wants_history
-from .ops import kernel_gradients, scatter_sum
+from .ops import scatter_sum
 from .pairs import BACKENDS, PairSums
 from .pressure import PressureProblem, SolverConfig, get_source_term
 from .scenes import Scene, make_scene
@@ -461,7 +461,7 @@ class Simulation:
 
     def _pair_sums(self, nbrs):
         """The pair sums of ``nbrs``, with the kernel gradients and, for ``"csr"``, the CSR layout."""
-        return PairSums(nbrs, self.state.mass, kernel_gradients(nbrs, self.kernel), backend=self.operator)
+        return PairSums(nbrs, self.state.mass, backend=self.operator, kernel=self.kernel)
 
     def _density(self, sums) -> torch.Tensor:
         rho = sums.density(self.kernel)

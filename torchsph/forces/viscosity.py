@@ -102,5 +102,5 @@ class XSPH:
     def acceleration(self, ctx) -> torch.Tensor:
         st, nb = ctx.state, ctx.nbrs
         fl = st.fluid.to(st.pos.dtype)
-        w = st.mass[nb.j] * fl[nb.j] * ctx.kernel.W(nb.distance) / (0.5 * (ctx.rho[nb.i] + ctx.rho[nb.j]))
+        w = st.mass[nb.j] * fl[nb.j] * ctx.sums.kernel_values(ctx.kernel) / (0.5 * (ctx.rho[nb.i] + ctx.rho[nb.j]))
         return (self.factor / ctx.dt) * ctx.sums.difference(w, st.vel)
