@@ -512,13 +512,15 @@ def _problem_of(sim, dt):
     return problem.op, sim.rho0 - problem.predicted_density(v_star), ctx
 
 
+@pytest.mark.parametrize("accel", ["jacobi", "chebyshev"])
 @pytest.mark.parametrize("norm", ["mean", "max"])
 @pytest.mark.parametrize("case", ["2d float64", "3d float32, rows over 3 threads"])
-def test_fused_jacobi_sweep_gives_the_torch_iteration(case, norm):
+def test_fused_jacobi_sweep_gives_the_torch_iteration(case, norm, accel):
     """The operator's fused sweep (csrc/pair_sums.c: the residual and the relaxed update in the
     density-rate pass) gives relaxed_jacobi's torch iteration: the same iterations per scene,
     the same pressures and residuals up to rounding, on a batch of free-surface scenes (clamped
-    rows) that converge after different numbers of iterations, from a warm start."""
+    rows) that converge after different numbers of iterations, from a warm start; with the
+    Chebyshev semi-iteration on the unprojected sweep too."""
     from torchsph import _native
 
     if _native.load() is None:
@@ -543,7 +545,7 @@ def test_fused_jacobi_sweep_gives_the_torch_iteration(case, norm):
         st = sim.state
         p0 = 0.5 * sim.buffers.warm["DI"]
         tol = (1e-4 if dtype == torch.float64 else 3e-4) * (10 if norm == "max" else 1)
-        settings = JacobiSettings(tol=tol, norm=norm, max_iter=300)
+        settings = JacobiSettings(tol=tol, norm=norm, max_iter=300, accel=accel)
         runs = {}
         for fused in (False, True):
             runs[fused] = relaxed_jacobi(op.apply, op.diag, rhs, p0, settings, mask=st.fluid, batch=st.batch,

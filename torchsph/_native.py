@@ -111,7 +111,7 @@ def load():
                 fn.restype = i64
                 fn.argtypes = [ctypes.POINTER(Grid), p, p, real, i64, i64, p, p, p, p, p, p]
             args = {"accel": [p] * 6, "rate": [p] * 6, "diag": [p] * 7,
-                    "sweep": [p] * 11 + [ctypes.c_double, i64, p, p, p]}
+                    "sweep": [p] * 11 + [ctypes.c_double, i64, p, p, p, p, p]}
             for kind, head in args.items():
                 for real in ("f32", "f64"):
                     for d in (2, 3):

@@ -174,14 +174,16 @@ def keep_out_of_walls(pos: torch.Tensor, vel: torch.Tensor, nbrs, wall: torch.Te
     that, so up to ``passes`` passes run, until none is left. At rest (the fluid ``1.1 h`` from
     the walls) nothing changes. ``pos``: the positions after the step (walls where they have
     moved to). Returns ``(pos, vel, number of particles corrected)``."""
-    e = wall[nbrs.j].nonzero().squeeze(1)  # fluid-wall pairs
+    e = wall.index_select(0, nbrs.j).nonzero().squeeze(1)  # fluid-wall pairs
     if e.numel() == 0:
         return pos, vel, 0
-    i_all, b_all = nbrs.i[e], nbrs.j[e]
-    u_all = nbrs.r_ij[e] / nbrs.distance[e].clamp(min=1e-12 * min_distance).unsqueeze(1)  # wall -> fluid at x(t)
+    i_all, b_all = nbrs.i.index_select(0, e), nbrs.j.index_select(0, e)  # (index_select: the fast gather)
+    dist = nbrs.distance.index_select(0, e).clamp(min=1e-12 * min_distance)
+    u_all = nbrs.r_ij.index_select(0, e) / dist.unsqueeze(1)  # wall -> fluid at x(t)
     corrected = torch.zeros(pos.shape[0], dtype=torch.bool, device=pos.device)
     for _ in range(passes):
-        new = domain.displacement(pos[i_all], pos[b_all]) if domain.any_periodic else pos[i_all] - pos[b_all]
+        xi, xb = pos.index_select(0, i_all), pos.index_select(0, b_all)
+        new = domain.displacement(xi, xb) if domain.any_periodic else xi - xb
         depth = min_distance - (new * u_all).sum(1)  # > 0: too close, or through
         bad = depth > 1e-12 * min_distance
         if not bool(bad.any()):

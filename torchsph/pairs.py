@@ -144,10 +144,11 @@ class PairCSR:
         return C, g2
 
     def compiled_sweep(self, grad, mass, acc, p, rhs, inv, inv_rho2, flags, batch, dt2: float,
-                       use_max: bool, num_scenes: int):
+                       use_max: bool, num_scenes: int, extrapolate=None):
         """One fused Jacobi sweep (``sweep`` in ``csrc/pair_sums.c``) on the accelerations
         ``acc`` of ``p``: ``(p', P' = p' inv_rho2, per-scene sum or max of |r| [B] in float64)``,
-        or ``None`` where it cannot run."""
+        or ``None`` where it cannot run. ``extrapolate``: ``(p_before [N], w [B])``, the
+        Chebyshev step ``p' = w (p' - p_before) + p_before`` before the clamp."""
         fn = self._kernel("sweep", grad, mass)
         vectors = (p, rhs, inv, inv_rho2)
         if (fn is None or acc.shape != (self.n, grad.shape[1]) or acc.dtype != grad.dtype
@@ -155,11 +156,17 @@ class PairCSR:
                 or flags.dtype != torch.uint8 or batch.dtype != torch.long):
             return None
         acc, p, rhs, inv, inv_rho2, flags, batch = (t.contiguous() for t in (acc, *vectors, flags, batch))
+        pb = wb = None
+        if extrapolate is not None:
+            pb, wb = extrapolate[0].contiguous(), extrapolate[1].to(torch.float64).contiguous()
+            if pb.shape != p.shape or pb.dtype != p.dtype or wb.shape != (num_scenes,):
+                return None
         p_out, P_out = torch.empty_like(p), torch.empty_like(p)
         err = torch.zeros((len(self._row_blocks()), num_scenes), dtype=torch.float64)
         head = [t.data_ptr() for t in (self.crow, self.col, grad, mass, acc, p, rhs, inv, inv_rho2, flags, batch)]
         tail = [p_out.data_ptr(), P_out.data_ptr()]
-        self._run(fn, head + [float(dt2), int(use_max)] + tail, per_block=lambda k: (err[k].data_ptr(),))
+        ext = [None, None] if pb is None else [pb.data_ptr(), wb.data_ptr()]
+        self._run(fn, head + [float(dt2), int(use_max)] + ext + tail, per_block=lambda k: (err[k].data_ptr(),))
         return p_out, P_out, (err.amax(0) if use_max else err.sum(0))
 
     def _row_blocks(self):
@@ -334,13 +341,14 @@ class PairSums:
                 return out
         return self.C, self.sum((self.gradW * self.gradW).sum(1), weight)
 
-    def jacobi_sweep(self, acc, p, rhs, inv, inv_rho2, flags, batch, dt2: float, use_max: bool, num_scenes: int):
+    def jacobi_sweep(self, acc, p, rhs, inv, inv_rho2, flags, batch, dt2: float, use_max: bool, num_scenes: int,
+                     extrapolate=None):
         """The fused Jacobi sweep of :meth:`PairCSR.compiled_sweep` on this step's pairs, or
         ``None`` where the compiled passes do not run (then the caller iterates in torch)."""
         if not self.uses_compiled(acc, p, rhs):
             return None
         return self.csr.compiled_sweep(self.gradW, self.mass, acc, p, rhs, inv, inv_rho2, flags, batch, dt2,
-                                       use_max, num_scenes)
+                                       use_max, num_scenes, extrapolate)
 
     def uses_compiled(self, *inputs: torch.Tensor) -> bool:
         """Whether the compiled passes are wanted for sums of ``inputs``: the ``"csr"`` layout

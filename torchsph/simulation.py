@@ -384,9 +384,11 @@ class Simulation:
     def _divergence(self, info: StepInfo, solves):
         """``(scene index, why)`` the step just taken diverged, or None."""
         st = self.state
-        bad = ~(torch.isfinite(st.pos).all(1) & torch.isfinite(st.vel).all(1)) & st.fluid
         limit = self.buffers.scene["speed_limit"]
-        fast = st.fluid & (st.vel.norm(dim=1) > limit[st.batch])
+        bad = fast = None
+        if not self._state_is_sane(float(limit.min())):
+            bad = ~(torch.isfinite(st.pos).all(1) & torch.isfinite(st.vel).all(1)) & st.fluid
+            fast = st.fluid & (st.vel.norm(dim=1) > limit[st.batch])
         for name, solve in solves.items():
             # a solve that ran out of iterations with its residual above where it started and far
             # from its tolerance; one that stalls near the tolerance (VD at 3.5e-4 for 1e-4) is
@@ -400,7 +402,7 @@ class Simulation:
                            f"({float(solve.initial[k]):.3g} -> {float(solve.residual[k]):.3g}) at t = {self.t:.6g} s "
                            f"(step {self.step_count}, dt {info.dt:.3g} s)")
         for mask, what in ((bad, "has NaN or Inf"), (fast, "is faster than its scene's speed_limit")):
-            if bool(mask.any()):
+            if mask is not None and bool(mask.any()):
                 k = int(mask.nonzero()[0])
                 b, local = scene_row(st, k)
                 return b, (f"fluid particle {local} of scene {b} ({self.scenes[b].name}) {what} "
@@ -440,9 +442,19 @@ class Simulation:
             mass = mass.index_copy(0, walls, psi.to(mass.dtype))
         self.state = st.replace(pos=pos, vel=vel, mass=mass)
 
+    def _state_is_sane(self, speed_limit: float) -> bool:
+        """Whether every position and velocity is finite and no particle is faster than
+        ``speed_limit``, in a few reductions and one sync: a sum of all values is finite
+        exactly when they all are (a NaN or an Inf carries into it; positions and speeds are
+        far from float overflow). Where this says no, the caller finds the particles."""
+        st = self.state
+        probe = torch.stack([st.pos.sum() + st.vel.sum(), (st.vel * st.vel).sum(1).max() if st.num_particles else
+                             st.vel.new_zeros(())]).tolist()
+        return math.isfinite(probe[0]) and probe[1] <= speed_limit * speed_limit
+
     def _check_finite(self):
         st = self.state
-        if not bool(torch.isfinite(st.pos).all() & torch.isfinite(st.vel).all()):
+        if not self._state_is_sane(math.inf) and not bool(torch.isfinite(st.pos).all() & torch.isfinite(st.vel).all()):
             raise ValueError(
                 f"the state holds NaN or Inf at t = {self.t:g} s (step {self.step_count}); the step was too "
                 "large or the solver diverged: reduce dt (or cfl) or raise max_iter"

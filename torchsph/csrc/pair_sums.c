@@ -12,7 +12,9 @@
  *   sweep:  the rate pass of A p = dt^2 rate(a) on the accelerations a of the pass before, and in
  *           the same row loop the relaxed Jacobi update of the solve (torchsph/pressure/jacobi.py):
  *             r_i = rhs_i - (A p)_i
- *             p'_i = p_i + inv_i r_i    (inv_i = omega / a_ii; clamp rows: max(p'_i, 0))
+ *             p'_i = p_i + inv_i r_i    (inv_i = omega / a_ii)
+ *             p'_i = w_b (p'_i - pb_i) + pb_i   (with pb: the Chebyshev step, scene b's weight)
+ *             p'_i = max(p'_i, 0)       (clamp rows)
  *             P'_i = p'_i / rho_i^2     (the next accel pass's input)
  *             e_i = |r_i|, 0 off the unknowns and on a clamp row at p_i <= 0 with r_i > 0
  *           and each scene's sum (or max) of e_i into err[b] (one err array per call; batch
@@ -80,7 +82,8 @@
     void NAME(const int32_t *crow, const int32_t *col, const REAL *grad, const REAL *mass,        \
               const REAL *acc, const REAL *p, const REAL *rhs, const REAL *inv,                   \
               const REAL *inv_rho2, const uint8_t *flags, const int64_t *batch, double dt2,      \
-              int64_t use_max, REAL *p_out, REAL *P_out, double *err, int64_t r0, int64_t r1) {   \
+              int64_t use_max, const REAL *pb, const double *wb, REAL *p_out, REAL *P_out,         \
+              double *err, int64_t r0, int64_t r1) {                                               \
         /* each scene's sum builds up in a local (batch is sorted), written once per scene:     \
            no store per row into err, which other threads' err arrays may share a line with */  \
         int64_t b = r0 < r1 ? batch[r0] : 0;                                                       \
@@ -104,6 +107,7 @@
                 ei = r < 0 ? -r : r;                                                               \
                 if ((f & 2) && p[i] <= 0 && r > 0) ei = 0;                                         \
                 pn = p[i] + inv[i] * r;                                                            \
+                if (pb) pn = (REAL)wb[batch[i]] * (pn - pb[i]) + pb[i];                            \
                 if ((f & 2) && pn < 0) pn = 0;                                                     \
             }                                                                                      \
             p_out[i] = pn;                                                                         \

@@ -101,12 +101,13 @@ class SurfaceTension:
     def acceleration(self, ctx) -> torch.Tensor:
         st, nb = ctx.state, ctx.nbrs
         n = normals(ctx)
-        fl = st.fluid.to(st.pos.dtype)[nb.j]
+        fl = st.fluid.to(st.pos.dtype).index_select(0, nb.j)
         r = nb.distance
         unit = nb.r_ij / r.clamp(min=1e-12 * ctx.kernel.h).unsqueeze(1)
-        K = fl * 2 * ctx.rho0 / (ctx.rho[nb.i] + ctx.rho[nb.j])
+        K = fl * 2 * ctx.rho0 / (ctx.rho.index_select(0, nb.i) + ctx.rho.index_select(0, nb.j))
         depth = _mass_depth(self, ctx)
-        cohesion = ctx.sums.reduce((K * depth * st.mass[nb.j] * cohesion_kernel(r, ctx.kernel.support)).unsqueeze(1)
+        m_j = st.mass.index_select(0, nb.j)
+        cohesion = ctx.sums.reduce((K * depth * m_j * cohesion_kernel(r, ctx.kernel.support)).unsqueeze(1)
                                    * unit)
         # the curvature term sum_j K_ij (n_i - n_j) is linear in n: -difference(K, n)
         return -self.gamma * (cohesion - ctx.sums.difference(K, n))
@@ -128,8 +129,8 @@ class Adhesion:
 
     def acceleration(self, ctx) -> torch.Tensor:
         st, nb = ctx.state, ctx.nbrs
-        wall = st.boundary.to(st.pos.dtype)[nb.j]
+        wall = st.boundary.to(st.pos.dtype).index_select(0, nb.j)
         r = nb.distance
         unit = nb.r_ij / r.clamp(min=1e-12 * ctx.kernel.h).unsqueeze(1)
-        w = wall * _mass_depth(self, ctx) * st.mass[nb.j] * adhesion_kernel(r, ctx.kernel.support)
+        w = wall * _mass_depth(self, ctx) * st.mass.index_select(0, nb.j) * adhesion_kernel(r, ctx.kernel.support)
         return -self.beta * ctx.sums.reduce(w.unsqueeze(1) * unit)

@@ -70,12 +70,12 @@ class LaminarViscosity:
 
     def acceleration(self, ctx) -> torch.Tensor:
         st, nb = ctx.state, ctx.nbrs
-        vol = _sender_volume(ctx, self.walls == "no-slip")[nb.j]
+        vol = _sender_volume(ctx, self.walls == "no-slip").index_select(0, nb.j)
         denom = nb.distance * nb.distance + 0.01 * ctx.kernel.h**2
         if self.form == "morris":  # linear in v: sum_j w_ij (v_i - v_j) = -difference(w, v)
             w = vol * (nb.r_ij * ctx.gradW).sum(1) / denom
             return -2 * self.nu * ctx.sums.difference(w, st.vel)
-        v_ij = st.vel[nb.i] - st.vel[nb.j]
+        v_ij = st.vel.index_select(0, nb.i) - st.vel.index_select(0, nb.j)
         w = vol * (v_ij * nb.r_ij).sum(1) / denom
         return 2 * (st.dim + 2) * self.nu * ctx.sums.reduce(w.unsqueeze(1) * ctx.gradW)
 
@@ -102,5 +102,6 @@ class XSPH:
     def acceleration(self, ctx) -> torch.Tensor:
         st, nb = ctx.state, ctx.nbrs
         fl = st.fluid.to(st.pos.dtype)
-        w = st.mass[nb.j] * fl[nb.j] * ctx.sums.kernel_values(ctx.kernel) / (0.5 * (ctx.rho[nb.i] + ctx.rho[nb.j]))
+        rho_i, rho_j = ctx.rho.index_select(0, nb.i), ctx.rho.index_select(0, nb.j)
+        w = (st.mass * fl).index_select(0, nb.j) * ctx.sums.kernel_values(ctx.kernel) / (0.5 * (rho_i + rho_j))
         return (self.factor / ctx.dt) * ctx.sums.difference(w, st.vel)

@@ -55,7 +55,7 @@ class IISPHOperator:
         """``A p``: the density change in one step caused by the pressure accelerations of ``p``."""
         return self.dt**2 * self.density_rate(self.acceleration(p))
 
-    def sweep(self, p, rhs, inv, valid, clamp, batch, num_scenes: int, use_max: bool):
+    def sweep(self, p, rhs, inv, valid, clamp, batch, num_scenes: int, use_max: bool, extrapolate=None):
         """One relaxed-Jacobi iteration fused into the operator's two passes (the ``sweep`` of
         :func:`~torchsph.pressure.relaxed_jacobi`): ``(p', per-scene sum or max of |r| [B])``,
         or ``None`` where the compiled passes do not run. The second pass, the density rate
@@ -70,7 +70,7 @@ class IISPHOperator:
             self._flags = (valid, clamp, flags)
         P = self._next[1] if self._next is not None and self._next[0] is p else p * self.inv_rho2
         out = self.sums.jacobi_sweep(self.sums.pressure_acceleration(P), p, rhs, inv, self.inv_rho2,
-                                     self._flags[2], batch, self.dt**2, use_max, num_scenes)
+                                     self._flags[2], batch, self.dt**2, use_max, num_scenes, extrapolate)
         if out is None:
             return None
         self._next = (out[0], out[1])

@@ -97,11 +97,17 @@ def relaxed_jacobi(
             whose residual asks for a negative value (``r_i > 0``) counts as converged (0).
         sweep: optionally, one plain iteration in a single call, for operators that can fuse it
             into their own passes: ``sweep(p, rhs, inv, valid, clamp, batch, num_scenes,
-            use_max)`` returns ``(p', e)``, where ``p'`` is the clamped update
+            use_max, extrapolate)`` returns ``(p', e)``, where ``p'`` is the clamped update
             ``p + inv (rhs - A p)`` on the ``valid`` rows (``p`` elsewhere), ``inv = omega /
             diag``, and ``e [B]`` each scene's sum (``use_max``: max) of the ``|r_i|`` this
-            function counts; or ``None``, and the iteration runs in torch. Not used with
-            ``accel="chebyshev"``. It must give this function's results (tested).
+            function counts; or ``None``, and the iteration runs in torch. It must give this
+            function's results (tested). With ``accel="chebyshev"`` it takes a last argument,
+            ``(p_before, w [B])`` or ``None``: with it, ``p'`` is the Chebyshev step
+            ``w (p + inv r - p_before) + p_before``, then clamped. Up to the first extrapolation
+            the weights depend on the residual just measured, so there the extrapolation and the
+            clamp follow in torch on the sweep's clamped ``p'``: the same as extrapolating the
+            unclamped one, since the weights are >= 1 and the iterate before is >= 0 on the
+            clamp rows.
     Returns:
         ``(p, SolveInfo)``.
     """
@@ -123,10 +129,21 @@ def relaxed_jacobi(
         rho = torch.full((num_scenes,), settings.chebyshev_rho, dtype=p.dtype, device=p.device)
         err_delay = None
     use_max = settings.norm == "max"
+    # the clamp as one maximum: 0 on the clamp rows, -inf elsewhere
+    lower = None if clamp is None else torch.where(clamp, torch.zeros_like(p), torch.full_like(p, -torch.inf))
+    delay = settings.chebyshev_delay
+    sweeps = 0  # updates made, in every scene still iterating
     while True:
-        fused = None if chebyshev or sweep is None else sweep(p, rhs, inv, valid, clamp, batch, num_scenes, use_max)
+        # after the first extrapolation the Chebyshev weight of this update is known before its
+        # residual: the sweep extrapolates too (before that, and in torch, _chebyshev does)
+        steady = chebyshev and sweeps > delay
+        w_next = 4.0 / (4.0 - rho * rho * weight) if steady else None
+        fused = None
+        if sweep is not None:
+            fused = sweep(p, rhs, inv, valid, clamp, batch, num_scenes, use_max,
+                          (p_before, w_next) if steady else None)
         if fused is not None:
-            p_next, err = fused
+            p_hat, err = fused
             err = err.to(p.dtype) / (scale if use_max else count)
         else:
             r = rhs - apply_A(p)
@@ -146,38 +163,45 @@ def relaxed_jacobi(
         still = int(active.sum())  # the one sync per iteration
         if still == 0:
             break
-        if fused is not None:  # p_next is p on the rows that are not unknowns
-            p = p_next if still == num_scenes else torch.where(active[batch], p_next, p)
+        if fused is not None and (not chebyshev or steady):  # the sweep's p' is the next iterate
+            if steady:
+                p_before, weight = p, w_next
+            p = p_hat if still == num_scenes else torch.where(active[batch], p_hat, p)  # p_hat: p off the unknowns
             iterations += active.long()
+            sweeps += 1
             continue
-        update = active[batch] & valid
-        p_new = p + inv * r
+        p_new = p + inv * r if fused is None else p_hat
         if chebyshev:
             p_new, p_before, weight, rho, err_delay = _chebyshev(
-                p_new, p, p_before, weight, rho, err, err_delay, iterations, settings, batch)
-        if clamp is not None:
-            p_new = torch.where(clamp, p_new.clamp(min=0.0), p_new)
-        p = torch.where(update, p_new, p)
+                p_new, p, p_before, weight, rho, err, err_delay, sweeps, settings, batch)
+        if lower is not None:
+            p_new = torch.maximum(p_new, lower)  # the clamp rows at p >= 0
+        if fused is None:
+            p = torch.where(active[batch] & valid, p_new, p)
+        else:  # the sweep left p on the rows that are not unknowns (0, and 0 extrapolated)
+            p = p_new if still == num_scenes else torch.where(active[batch], p_new, p)
         iterations += active.long()
+        sweeps += 1
     return p, SolveInfo(iterations, err, err <= settings.tol, history, initial)
 
 
-def _chebyshev(p_hat, p, p_before, weight, rho, err, err_delay, iterations, settings, batch):
-    """One Chebyshev extrapolation of the Jacobi update ``p_hat`` (per scene, tensors only):
-    ``p_next = w (p_hat - p_before) + p_before``. Returns the new iterate and the state."""
-    k, delay = iterations, settings.chebyshev_delay
+def _chebyshev(p_hat, p, p_before, weight, rho, err, err_delay, k: int, settings, batch):
+    """One Chebyshev extrapolation of the Jacobi update ``p_hat``: ``p_next = w (p_hat -
+    p_before) + p_before`` with each scene's weight ``w``. ``k`` is the number of updates made
+    so far, the same in every scene still iterating (a scene that stopped keeps its rows, so
+    its weight does not matter), which keeps the schedule on the host. Returns the new iterate
+    and the state ``(p_before, weight, rho, err_delay)``."""
+    delay = settings.chebyshev_delay
     if settings.chebyshev_rho == 0:  # estimate rho per scene from the residual's decay over the delay
-        start = k == delay // 2
-        err_delay = torch.where(start, err, err if err_delay is None else err_delay)
-        ratio = err / err_delay.clamp_min(torch.finfo(err.dtype).tiny)
-        # a residual that did not fall over the delay (or was 0) tells nothing: plain Jacobi (rho 0)
-        ratio = torch.where(torch.isfinite(ratio) & (ratio < 1.0), ratio, torch.zeros_like(ratio))
-        ratio = ratio ** (1.0 / max(delay - delay // 2, 1))
-        rho = torch.where(k == delay, ratio.clamp(max=RHO_MAX), rho)
-    on = k >= delay
-    first = k == delay
-    new_weight = torch.where(first, 2.0 / (2.0 - rho * rho), 4.0 / (4.0 - rho * rho * weight))
-    weight = torch.where(on, new_weight, torch.ones_like(weight))
-    w = weight[batch]
-    p_next = torch.where(on[batch], w * (p_hat - p_before) + p_before, p_hat)
-    return p_next, p, weight, rho, err_delay
+        if k == delay // 2:
+            err_delay = err
+        if k == delay:
+            ratio = err / err_delay.clamp_min(torch.finfo(err.dtype).tiny)
+            # a residual that did not fall over the delay (or was 0) tells nothing: plain Jacobi (rho 0)
+            ratio = torch.where(torch.isfinite(ratio) & (ratio < 1.0), ratio, torch.zeros_like(ratio))
+            rho = (ratio ** (1.0 / max(delay - delay // 2, 1))).clamp(max=RHO_MAX)
+    if k < delay:
+        return p_hat, p, weight, rho, err_delay
+    weight = 2.0 / (2.0 - rho * rho) if k == delay else 4.0 / (4.0 - rho * rho * weight)
+    w = weight if weight.numel() == 1 else weight[batch]  # one scene: broadcast, no gather
+    return w * (p_hat - p_before) + p_before, p, weight, rho, err_delay
