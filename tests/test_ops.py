@@ -346,6 +346,16 @@ def test_compiled_operator_sums_equal_the_sparse_products_and_scatter(dim, dtype
             got = getattr(sums["compiled"], fn)(x)
             torch.testing.assert_close(got, ref, rtol=eps, atol=eps * float(ref.abs().max()))
     assert float(sums["compiled"].density_rate(v)[wall].abs().max()) == 0  # wall rows have no pairs
+    # eq. 19's gradient along a shift, one compiled pass, against the [N, d, d] gradient of the
+    # scatter reference times the shift (fluid senders weighted, as VD+PS's resampling)
+    rho = sums["scatter"].density(k)
+    s = torch.randn(pos.shape[0], dim, generator=g, dtype=torch.float64).to(dtype) * 1e-3
+    fl = (~wall).to(dtype)
+    ref = torch.bmm(sums["scatter"].velocity_gradient(v, rho, weight=fl), s.unsqueeze(2)).squeeze(2)
+    assert sums["compiled"].csr.compiled_shift(gw, mass * fl, v, s, 1.0 / rho) is not None  # it does run
+    for name in ("compiled", "csr"):
+        got = sums[name].velocity_gradient_along(v, rho, s, weight=fl)
+        torch.testing.assert_close(got, ref, rtol=eps, atol=eps * float(ref.abs().max()))
     # with a graph to keep (gradients wanted through the kernel gradients), the sparse products run
     gw_grad = gw.clone().requires_grad_(True)
     a = PairSums(nb, mass, gw_grad, backend="csr").pressure_acceleration(P)

@@ -499,6 +499,26 @@ def test_solver_config_from_dict():
     assert c.settings("PS").tol == 1e-3
 
 
+def test_acceleration_per_solve():
+    """accel_vd (and accel_di, accel_ps) set one solve's iteration in place of accel: Chebyshev
+    on VD+PS's long VD solve cuts its iterations, the PS solve stays plain Jacobi (the same
+    iterations as without), and a bad name is refused in one line."""
+    c = SolverConfig(accel_vd="chebyshev")
+    assert (c.settings("VD").accel, c.settings("PS").accel, c.settings("DI").accel) == ("chebyshev", "jacobi", "jacobi")
+    assert SolverConfig(accel="chebyshev", accel_ps="jacobi").settings("PS").accel == "jacobi"
+    runs = {}
+    for solver in ({}, {"accel_vd": "chebyshev"}):
+        sim = Simulation(make_scene("dam_break_2d", spacing=0.05), source="VD+PS", dt=0.004, solver=solver)
+        first = sim.step()
+        for _ in range(15):
+            sim.step()
+        runs[bool(solver)] = (first, sim.step())
+    assert runs[True][0].iterations["PS"] == runs[False][0].iterations["PS"]  # the same first VD result, PS plain
+    assert runs[True][1].iterations["VD"][0] < 0.7 * runs[False][1].iterations["VD"][0]
+    with pytest.raises(ValueError, match="unknown solver acceleration 'fast'"):
+        SolverConfig(accel_vd="fast")
+
+
 def _problem_of(sim, dt):
     """The pressure problem of ``sim``'s next step: ``(operator, DI source, state)``."""
     from torchsph.pressure import PressureProblem

@@ -110,7 +110,7 @@ def load():
                 fn = getattr(lib, name)
                 fn.restype = i64
                 fn.argtypes = [ctypes.POINTER(Grid), p, p, real, i64, i64, p, p, p, p, p, p]
-            args = {"accel": [p] * 6, "rate": [p] * 6, "diag": [p] * 7,
+            args = {"accel": [p] * 6, "rate": [p] * 6, "diag": [p] * 7, "shift": [p] * 8,
                     "sweep": [p] * 11 + [ctypes.c_double, i64, p, p, p, p, p]}
             for kind, head in args.items():
                 for real in ("f32", "f64"):

@@ -143,6 +143,19 @@ class PairCSR:
         self._run(fn, [t.data_ptr() for t in (self.crow, self.col, grad, mass, weight, C, g2)])
         return C, g2
 
+    def compiled_shift(self, grad, weight, v, s, inv_rho):
+        """``(1/rho_i) sum_j weight_j (v_j - v_i) (grad_ij . s_i)`` ``[N, d]`` in one compiled pass
+        (``shift`` in ``csrc/pair_sums.c``), or ``None`` where it cannot run."""
+        fn = self._kernel("shift", grad, weight)
+        d = grad.shape[1]
+        if (fn is None or v.shape != (self.n, d) or s.shape != (self.n, d) or inv_rho.shape != (self.n,)
+                or not (v.dtype == s.dtype == inv_rho.dtype == grad.dtype)):
+            return None
+        v, s, inv_rho = v.contiguous(), s.contiguous(), inv_rho.contiguous()
+        out = torch.empty((self.n, d), dtype=grad.dtype)
+        self._run(fn, [t.data_ptr() for t in (self.crow, self.col, grad, weight, v, s, inv_rho, out)])
+        return out
+
     def compiled_sweep(self, grad, mass, acc, p, rhs, inv, inv_rho2, flags, batch, dt2: float,
                        use_max: bool, num_scenes: int, extrapolate=None):
         """One fused Jacobi sweep (``sweep`` in ``csrc/pair_sums.c``) on the accelerations
@@ -367,3 +380,15 @@ class PairSums:
         """Eq. 19: ``(grad v)_i = (1/rho_i) sum_j m_j w_j (v_j - v_i) (outer) gradW_ij``
         ``[N, d, d]`` (row: velocity component, column: derivative direction)."""
         return self.grad_outer(v, weight) / rho.view(-1, 1, 1)
+
+    def velocity_gradient_along(self, v: torch.Tensor, rho: torch.Tensor, s: torch.Tensor,
+                                weight: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """``(grad v)_i s_i`` ``[N, d]``: eq. 19's gradient (:meth:`velocity_gradient`) applied to
+        a vector per particle ``s [N, d]``, the first-order change of ``v`` over a displacement
+        ``s``; one compiled pass where it runs, without the ``[N, d, d]`` tensor."""
+        mw = self.mass if weight is None else self.mass * weight
+        if self.uses_compiled(v, s, rho, mw):
+            out = self.csr.compiled_shift(self.gradW, mw, v, s, 1.0 / rho)
+            if out is not None:
+                return out
+        return torch.bmm(self.velocity_gradient(v, rho, weight), s.unsqueeze(2)).squeeze(2)

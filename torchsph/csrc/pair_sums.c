@@ -9,6 +9,8 @@
  *   accel:  a_i = -sum_j m_j (P_i + P_j) gradW_ij            (P = p / rho^2, 0 on wall rows)
  *   rate:   r_i =  sum_j m_j (v_i - v_j) . gradW_ij
  *   diag:   C_i = sum_j m_j gradW_ij,  g2_i = sum_j w_j |gradW_ij|^2     (w: the fluid senders' m)
+ *   shift:  u_i = (1/rho_i) sum_j w_j (v_j - v_i) (gradW_ij . s_i)        (w: m_j times a weight)
+ *           the velocity gradient of eq. 19 applied to the shift s_i, without the d x d tensor
  *   sweep:  the rate pass of A p = dt^2 rate(a) on the accelerations a of the pass before, and in
  *           the same row loop the relaxed Jacobi update of the solve (torchsph/pressure/jacobi.py):
  *             r_i = rhs_i - (A p)_i
@@ -77,6 +79,24 @@
         }                                                                                          \
     }
 
+#define SHIFT(NAME, REAL, d)                                                                       \
+    void NAME(const int32_t *crow, const int32_t *col, const REAL *grad, const REAL *w,           \
+              const REAL *v, const REAL *s, const REAL *inv_rho, REAL *out, int64_t r0, int64_t r1) { \
+        for (int64_t i = r0; i < r1; ++i) {                                                        \
+            REAL acc[3] = {0, 0, 0};                                                               \
+            const REAL *vi = v + i * d, *si = s + i * d;                                           \
+            for (int64_t e = crow[i]; e < crow[i + 1]; ++e) {                                      \
+                const int64_t j = col[e];                                                          \
+                const REAL *vj = v + j * d;                                                        \
+                REAL gs = 0;                                                                       \
+                for (int64_t a = 0; a < d; ++a) gs += grad[e * d + a] * si[a];                     \
+                const REAL c = w[j] * gs;                                                          \
+                for (int64_t a = 0; a < d; ++a) acc[a] += c * (vj[a] - vi[a]);                     \
+            }                                                                                      \
+            for (int64_t a = 0; a < d; ++a) out[i * d + a] = acc[a] * inv_rho[i];                  \
+        }                                                                                          \
+    }
+
 /* flags: bit 0 the row is an unknown (fluid, nonzero diagonal), bit 1 it is clamped (p >= 0) */
 #define SWEEP(NAME, REAL, d)                                                                       \
     void NAME(const int32_t *crow, const int32_t *col, const REAL *grad, const REAL *mass,        \
@@ -140,3 +160,7 @@ SWEEP(tsph_sweep_f32_2, float, 2)
 SWEEP(tsph_sweep_f32_3, float, 3)
 SWEEP(tsph_sweep_f64_2, double, 2)
 SWEEP(tsph_sweep_f64_3, double, 3)
+SHIFT(tsph_shift_f32_2, float, 2)
+SHIFT(tsph_shift_f32_3, float, 3)
+SHIFT(tsph_shift_f64_2, double, 2)
+SHIFT(tsph_shift_f64_3, double, 3)

@@ -77,6 +77,5 @@ class ParticleShifting:
         length = shift.norm(dim=1, keepdim=True)
         shift = shift * (cap / length.clamp_min(cap)) * ctx.fluid_col
         if self.correct_velocity:
-            grad_v = sums.velocity_gradient(vel, ctx.rho)
-            vel = vel + torch.bmm(grad_v, shift.unsqueeze(2)).squeeze(2) * ctx.fluid_col
+            vel = vel + sums.velocity_gradient_along(vel, ctx.rho, shift) * ctx.fluid_col
         return pos + shift, vel

@@ -49,6 +49,11 @@ class SolverConfig:
     # "jacobi" (the paper's relaxed Jacobi) or "chebyshev" (the Chebyshev semi-iteration around
     # it, pressure/jacobi.py), with the spectral radius chebyshev_rho (0: estimated per scene)
     accel: str = "jacobi"
+    # per solve, in place of accel (None: accel): e.g. accel_vd="chebyshev" accelerates the long
+    # VD solve and keeps the short DI-type ones plain
+    accel_di: Optional[str] = None
+    accel_vd: Optional[str] = None
+    accel_ps: Optional[str] = None
     chebyshev_rho: float = 0.0
     record_history: bool = False  # keep the residual of every iteration (SolveInfo.history)
 
@@ -94,8 +99,9 @@ class SolverConfig:
         """The settings of solve ``"DI"``, ``"VD"`` or ``"PS"``."""
         check_choice("solve", solve, SOLVES)
         key = solve.lower()
+        accel = getattr(self, f"accel_{key}")
         jacobi = JacobiSettings(tol=getattr(self, f"tol_{key}"), omega=self.omega, min_iter=self.min_iter,
-                                max_iter=self.max_iter, norm=self.residual, accel=self.accel,
+                                max_iter=self.max_iter, norm=self.residual, accel=self.accel if accel is None else accel,
                                 chebyshev_rho=self.chebyshev_rho)
         return SolveSpec(solve, jacobi, getattr(self, f"warm_{key}"),
                          self.warm_vd_dense if solve == "VD" else None)

@@ -69,8 +69,10 @@ class PressureProblem:
         self.warm[name] = p
         return p, info
 
-    def velocity_gradient(self, v: torch.Tensor) -> torch.Tensor:
-        """Eq. 19 over the fluid neighbours of ``x(t)``: ``[N, d, d]`` (0 on wall rows)."""
+    def resample(self, v: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+        """Eq. 17: ``v_i + (grad v)_i shift_i``, the velocity ``v`` at positions moved by
+        ``shift``, with eq. 19's gradient (:meth:`velocity_gradient`) over the fluid neighbours
+        of ``x(t)`` (wall rows keep ``v``)."""
         fl = self.ctx.fluid.to(v.dtype)
-        g = self.ctx.sums.velocity_gradient(v, self.rho.clamp(min=1e-12), weight=fl)
-        return g * self.fluid_col.unsqueeze(2)
+        dv = self.ctx.sums.velocity_gradient_along(v, self.rho.clamp(min=1e-12), shift, weight=fl)
+        return v + dv * self.fluid_col

@@ -102,6 +102,5 @@ class VelocityDivergenceParticleShift(SourceTerm):
         # a DI source for v': rho** on the current neighbourhood
         p_shift, info = problem.solve("PS", DensityInvariance.rhs(problem, v_prime))
         shift = problem.dt**2 * problem.op.acceleration(p_shift) * problem.fluid_col  # positions only
-        grad_v = problem.velocity_gradient(v_prime)  # eq. 19, neighbourhood of x(t)
-        vel = v_prime + torch.bmm(grad_v, shift.unsqueeze(2)).squeeze(2)  # eq. 17
+        vel = problem.resample(v_prime, shift)  # eq. 17 with eq. 19's gradient, neighbourhood of x(t)
         return Update(vel=vel, p=vd.p, advect=v_prime, shift=shift, infos={**vd.infos, "PS": info})
