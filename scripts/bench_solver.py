@@ -64,6 +64,9 @@ def run_torchsph(source, dt, args, tol_di=None, accel="jacobi", sums="compiled")
         ms_pressure=statistics.median(r.ms["pressure"] for r in rows),
         ms_per_iteration=pressure_ms / max(sum(iters), 1),
         iteration_gb_s=traffic / (solve_ms / max(sum(iters), 1) * 1e-3) / 1e9,
+        # a solve of k updates applies the operator k + 1 times (the last measures the residual
+        # of the p it returns): the traffic per application, over the loop time per application
+        sweep_gb_s=traffic / (solve_ms / max(sum(iters) + sum(len(r.iterations) for r in rows), 1) * 1e-3) / 1e9,
         iterations=sum(iters) / len(iters),
         iterations_by_solve={n: sum(r.iterations[n][0] for r in rows) / len(rows) for n in rows[0].iterations},
         density_error=sum(r.density_error_avg[0] for r in rows) / len(rows),
@@ -200,11 +203,13 @@ def main(argv=None):
           "(SPlisHSPlasH's neighbourhood-search timer); kernel ms: torchsph's kernel gradients and pair layout, "
           "which SPlisHSPlasH computes inside its other phases.")
     print("\nOne pressure iteration against the memory bandwidth (its least traffic, bytes_per_iteration, over "
-          "the time of the solves' Jacobi loops per iteration):")
+          "the time of the solves' Jacobi loops per update, and per operator application: a solve of k updates "
+          "makes k + 1, the last measuring the residual it returns):")
     for r in results:
         if "iteration_gb_s" in r:
-            print(f"  dt {1e3 * r['dt']:g} ms, {r['method']}: {r['iteration_gb_s']:.1f} GB/s = "
-                  f"{100 * r['iteration_gb_s'] / bandwidth:.0f} % of {bandwidth:.1f} GB/s")
+            print(f"  dt {1e3 * r['dt']:g} ms, {r['method']}: per update {r['iteration_gb_s']:.1f} GB/s = "
+                  f"{100 * r['iteration_gb_s'] / bandwidth:.0f} %, per application {r['sweep_gb_s']:.1f} GB/s = "
+                  f"{100 * r['sweep_gb_s'] / bandwidth:.0f} % of {bandwidth:.1f} GB/s")
     if not any(r["code"] == "SPlisHSPlasH" for r in results):
         print("\n(SPlisHSPlasH not run: set TORCHSPH_ANCHOR_PYTHON to a Python with pysplishsplash==2.19.0)")
     if args.json:
