@@ -20,6 +20,7 @@ its volume loss.
 from __future__ import annotations
 
 import argparse
+import statistics
 
 import _repro
 
@@ -54,7 +55,12 @@ def main(argv=None):
     ap.add_argument("--residual", default="mean", choices=["mean", "max"],
                     help="residual norm of the stopping test (the paper's 3D comparison uses the max)")
     ap.add_argument("--name", default="corner_dam_3d", help="file name stem of the outputs")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="run every variant this many times, in interleaved rounds, and report the median "
+                         "pressure time (the iterations repeat exactly; the times spread on a shared machine)")
     args = ap.parse_args(argv)
+    if args.repeat < 1:
+        ap.error(f"--repeat must be at least 1, got {args.repeat}")
     try:  # every variant's settings are checked before the first run
         variants = {name: parse_variant(name) for name in args.sources.split(",")}
         for source, solver in variants.values():
@@ -62,8 +68,9 @@ def main(argv=None):
     except ValueError as exc:
         ap.error(f"--sources: {exc}")
     h = _repro.spacing_of(args)
-    results = {"physics": args.physics, "spacing": h, "t_end": args.t_end, "residual": args.residual, "runs": {}}
-    for name, (source, solver) in variants.items():
+    results = {"physics": args.physics, "spacing": h, "t_end": args.t_end, "residual": args.residual,
+               "repeat": args.repeat, "runs": {}}
+    for k, (name, (source, solver)) in enumerate([item for _ in range(args.repeat) for item in variants.items()]):
         solver = dict(solver or {}, residual=args.residual)
         scene = _repro.with_physics(make_scene("corner_dam_3d", spacing=h), args.physics)
         sim = Simulation(scene, source=source, solver=solver, dt=args.dt)
@@ -80,13 +87,15 @@ def main(argv=None):
             series["volume_ratio"].append(info.volume_ratio[0])
             series["density_error_avg"].append(info.density_error_avg[0])
 
-        status, wall = _repro.run(sim, args.t_end, record, label=f"corner dam {name}", quiet=args.quiet)
+        round_ = f" (round {k // len(variants) + 1}/{args.repeat})" if args.repeat > 1 else ""
+        status, wall = _repro.run(sim, args.t_end, record, label=f"corner dam {name}{round_}", quiet=args.quiet)
         its_total = sum(sum(v) for v in series["iterations"].values())
+        repeats = results["runs"].get(name, {}).get("pressure_ms_repeats", []) + [sum(series["ms_pressure"])]
         results["runs"][name] = dict(
             series=series, status=status, wall_s=wall, steps=sim.step_count, num_fluid=scene.num_fluid,
             num_boundary=scene.num_boundary, iterations_total=its_total,
             iterations_per_step=its_total / max(sim.step_count, 1),
-            pressure_ms_total=sum(series["ms_pressure"]),
+            pressure_ms_total=statistics.median(repeats), pressure_ms_repeats=repeats,
         )
     runs = results["runs"]
     if "DI" in runs and "VD+PS" in runs:
@@ -120,14 +129,21 @@ def main(argv=None):
     fig.savefig(f"{args.out}/{args.name}_pressure_time.png", dpi=110)
     plt.close("all")
     for name, run in runs.items():
+        spread = ""
+        if len(run["pressure_ms_repeats"]) > 1:
+            spread = f" (median of {len(run['pressure_ms_repeats'])}: " + ", ".join(
+                f"{t / 1e3:.1f}" for t in run["pressure_ms_repeats"]) + " s)"
         print(f"{name}: {run['steps']} steps, {run['iterations_per_step']:.2f} iterations/step, pressure "
-              f"{run['pressure_ms_total'] / 1e3:.1f} s, volume ratio {run['series']['volume_ratio'][-1]:.4f}, "
+              f"{run['pressure_ms_total'] / 1e3:.1f} s{spread}, volume ratio {run['series']['volume_ratio'][-1]:.4f}, "
+              f"mean density error {100 * statistics.mean(run['series']['density_error_avg']):.3f} %, "
               f"{run['status']}, {run['wall_s']:.0f} s")
-    if "DI" in runs:
-        for name, run in runs.items():
-            if name.startswith("VD+PS"):
-                print(f"DI / {name}: pressure time {runs['DI']['pressure_ms_total'] / run['pressure_ms_total']:.2f}, "
-                      f"iterations {runs['DI']['iterations_total'] / run['iterations_total']:.2f} (paper: 1.6)")
+    # every DI variant (a lever applied to DI too) against every VD+PS variant
+    for base in [n for n, (source, _) in variants.items() if source == "DI"]:
+        for name, (source, _) in variants.items():
+            if source == "VD+PS":
+                run, ref = runs[name], runs[base]
+                print(f"{base} / {name}: pressure time {ref['pressure_ms_total'] / run['pressure_ms_total']:.2f}, "
+                      f"iterations {ref['iterations_total'] / run['iterations_total']:.2f} (paper: 1.6)")
     print(f"raw numbers: {path}")
 
 

@@ -144,6 +144,16 @@ def test_repro_corner_dam_tiny(tmp_path):
     assert data["ratio_pressure_time_DI_over_VDPS"] > 0
     for name in ("corner_dam_3d_iterations.png", "corner_dam_3d_pressure_time.png"):
         assert (tmp_path / name).stat().st_size > 1000
+    # repeats: every variant runs again, the median time is reported; a DI variant is a baseline too
+    out = run_script("repro_corner_dam_3d.py", "--spacing", "0.3", "--t-end", "0.03", "--sources",
+                     "DI,DI:accel=chebyshev,VD+PS", "--repeat", "3", "--out", str(tmp_path), "--quiet", "--name", "rep")
+    runs = json.loads((tmp_path / "rep.json").read_text())["runs"]
+    assert all(len(r["pressure_ms_repeats"]) == 3 for r in runs.values())
+    assert all(r["pressure_ms_total"] == sorted(r["pressure_ms_repeats"])[1] for r in runs.values())
+    assert "DI:accel=chebyshev / VD+PS: pressure time" in out.stdout and "median of 3" in out.stdout
+    bad = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "repro_corner_dam_3d.py"), "--repeat", "0",
+                          "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert bad.returncode == 2 and "--repeat must be at least 1" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_repro_waterfall_tiny(tmp_path):
