@@ -107,6 +107,17 @@ def bytes_per_iteration(num_particles, num_pairs, dim, dtype, compiled=False):
     return 2 * dim * per_product + 8 * num_particles * s
 
 
+def median_of_rounds(rounds):
+    """Each configuration's numbers as the median over the rounds (the first round's otherwise)."""
+    out = []
+    for k, first in enumerate(rounds[0]):
+        same = [r[k] for r in rounds]
+        out.append({key: statistics.median(x[key] for x in same) if isinstance(value, float) and key != "dt" else value
+                    for key, value in first.items()})
+        out[-1]["rounds"] = len(same)
+    return out
+
+
 def run_anchor(dt, args):
     py = args.anchor_python or os.environ.get("TORCHSPH_ANCHOR_PYTHON")
     if not py or not os.path.exists(ANCHOR):
@@ -149,10 +160,15 @@ def main(argv=None):
     ap.add_argument("--sums", default="compiled",
                     help="the operator's pair sums to compare, comma-separated: compiled (csrc/pair_sums.c, "
                          "the default where it builds), sparse (the sparse products)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="rounds of every configuration (SPlisHSPlasH included), interleaved; the tables give "
+                         "each number's median over the rounds (this machine's timings spread by 10-20 %%)")
     ap.add_argument("--anchor-python", help="Python with pysplishsplash 2.19.0 (or $TORCHSPH_ANCHOR_PYTHON)")
     ap.add_argument("--timeout", type=float, default=900)
     ap.add_argument("--json", help="also write the raw results here")
     args = ap.parse_args(argv)
+    if args.repeat < 1:
+        ap.error(f"--repeat must be at least 1, got {args.repeat}")
 
     from torchsph.pressure import SolverConfig
 
@@ -166,24 +182,29 @@ def main(argv=None):
         ap.error(f"--sums: unknown {', '.join(map(repr, bad))}; valid: compiled, sparse")
     load = os.getloadavg()[0]
     bandwidth = memory_bandwidth(getattr(torch, args.dtype))
-    results = []
-    for dt in [float(x) for x in args.dts.split(",")]:
-        for source in args.sources.split(","):
-            for accel in args.accels.split(","):
-                for sums in args.sums.split(","):
-                    t0 = time.perf_counter()
-                    results.append(run_torchsph(source, dt, args, accel=accel, sums=sums))
-                    print(f"  torchsph {source} {accel} {sums} dt={dt}: {time.perf_counter() - t0:.1f} s",
-                          file=sys.stderr, flush=True)
-        if "DI" in args.sources.split(","):
-            for tol in [float(x) for x in args.di_tols.split(",") if x.strip()]:
-                results.append(run_torchsph("DI", dt, args, tol_di=tol))
-        anchor = run_anchor(dt, args)
-        if anchor:
-            results.append(anchor)
+    rounds = []
+    for k in range(args.repeat):  # interleaved rounds: every configuration once per round
+        results = []
+        for dt in [float(x) for x in args.dts.split(",")]:
+            for source in args.sources.split(","):
+                for accel in args.accels.split(","):
+                    for sums in args.sums.split(","):
+                        t0 = time.perf_counter()
+                        results.append(run_torchsph(source, dt, args, accel=accel, sums=sums))
+                        print(f"  round {k + 1}/{args.repeat}: torchsph {source} {accel} {sums} dt={dt}: "
+                              f"{time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+            if "DI" in args.sources.split(","):
+                for tol in [float(x) for x in args.di_tols.split(",") if x.strip()]:
+                    results.append(run_torchsph("DI", dt, args, tol_di=tol))
+            anchor = run_anchor(dt, args)
+            if anchor:
+                results.append(anchor)
+        rounds.append(results)
+    results = median_of_rounds(rounds)
     print(f"\nCorner breaking dam, spacing {args.spacing}, {results[0]['fluid']} fluid + {results[0]['boundary']} wall "
           f"particles, {args.steps} timed steps after {args.warmup} warm-up, torchsph {args.dtype} with "
-          f"{torch.get_num_threads()} threads; load average at start {load:.2f}; memory bandwidth (copy) "
+          f"{torch.get_num_threads()} threads; load average at start {load:.2f}; "
+          f"{'' if args.repeat == 1 else f'medians of {args.repeat} interleaved rounds; '}memory bandwidth (copy) "
           f"{bandwidth:.1f} GB/s\n")
     print("| dt (ms) | code | method | ms / step | search ms | kernel ms | pressure ms | ms / iteration | "
           "iterations / step | mean density error (%) | step vs SPlisHSPlasH | iteration vs SPlisHSPlasH | "

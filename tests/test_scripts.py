@@ -40,7 +40,7 @@ def test_check_device_on_the_cpu():
 def test_bench_solver_tiny(tmp_path):
     path = tmp_path / "solver.json"
     out = run_script("bench_solver.py", "--spacing", "0.3", "--steps", "1", "--warmup", "1", "--dts", "0.004",
-                     "--json", str(path), "--anchor-python", "/nonexistent")
+                     "--json", str(path), "--anchor-python", "/nonexistent", "--repeat", "2")
     assert "| dt (ms) | code |" in out.stdout
     data = json.loads(path.read_text())
     assert {r["method"] for r in data["results"]} == {"DI", "VD", "VD+PS", "DI (tol_di=0.0025)"}
@@ -49,6 +49,7 @@ def test_bench_solver_tiny(tmp_path):
     # k updates apply the operator k + 1 times, so the traffic per application comes out larger
     assert all(r["sweep_gb_s"] > r["iteration_gb_s"] and r["ms_kernel"] > 0 for r in data["results"])
     assert "search vs CompactNSearch" in out.stdout
+    assert all(r["rounds"] == 2 for r in data["results"]) and "medians of 2 interleaved rounds" in out.stdout
     assert "% of" in out.stdout
 
 
