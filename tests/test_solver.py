@@ -547,10 +547,12 @@ def test_fused_jacobi_sweep_gives_the_torch_iteration(case, norm, accel):
         pytest.skip(f"no C library here: {_native.error()}")
     threads = torch.get_num_threads()
     if case.startswith("2d"):
-        scenes = [make_scene("dam_break_2d", spacing=0.05), make_scene("dam_break_2d", spacing=0.05, width=0.3, height=0.5)]
+        scenes = [make_scene("dam_break_2d", spacing=0.05),
+                  make_scene("dam_break_2d", spacing=0.05, width=0.3, height=0.5)]
         dtype, dt = torch.float64, 0.004
     else:  # over 50k pairs: the rows split into 3 blocks, the first scene's rows over two of them
-        scenes = [make_scene("corner_dam_3d", spacing=0.08, block=1.4), make_scene("corner_dam_3d", spacing=0.08, block=0.8)]
+        scenes = [make_scene("corner_dam_3d", spacing=0.08, block=1.4),
+                  make_scene("corner_dam_3d", spacing=0.08, block=0.8)]
         dtype, dt = torch.float32, 0.004
         torch.set_num_threads(3)
     try:
