@@ -108,10 +108,15 @@ def bytes_per_iteration(num_particles, num_pairs, dim, dtype, compiled=False):
 
 
 def median_of_rounds(rounds):
-    """Each configuration's numbers as the median over the rounds (the first round's otherwise)."""
+    """Each configuration's numbers as the median over the rounds it ran in (a SPlisHSPlasH run
+    that failed in one round is left out of that round), keyed by (dt, code, method)."""
+    runs = {}
+    for results in rounds:
+        for r in results:
+            runs.setdefault((r["dt"], r["code"], r["method"]), []).append(r)
     out = []
-    for k, first in enumerate(rounds[0]):
-        same = [r[k] for r in rounds]
+    for same in runs.values():
+        first = same[0]
         out.append({key: statistics.median(x[key] for x in same) if isinstance(value, float) and key != "dt" else value
                     for key, value in first.items()})
         out[-1]["rounds"] = len(same)

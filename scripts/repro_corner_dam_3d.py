@@ -57,7 +57,8 @@ def main(argv=None):
     ap.add_argument("--name", default="corner_dam_3d", help="file name stem of the outputs")
     ap.add_argument("--repeat", type=int, default=1,
                     help="run every variant this many times, in interleaved rounds, and report the median "
-                         "pressure time (the iterations repeat exactly; the times spread on a shared machine)")
+                         "pressure time (the iterations repeat exactly; the times spread on a shared machine); "
+                         "the per-step series, the figures and the wall times are those of the last round")
     args = ap.parse_args(argv)
     if args.repeat < 1:
         ap.error(f"--repeat must be at least 1, got {args.repeat}")

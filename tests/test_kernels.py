@@ -114,6 +114,14 @@ def test_compiled_values_and_gradients_equal_the_torch_methods(name, dim, dtype)
     _, g_graph = kernel.values_and_gradients(leaf, leaf.norm(dim=1))
     assert g_graph.grad_fn is not None  # a graph to keep: the torch methods
 
+    class Changed(type(kernel)):  # a kernel derived from this one, with formulas of its own
+        def _f(self, q):
+            return 2 * super()._f(q)
+
+    changed = Changed(dim, 0.3)
+    assert changed._compiled(r_ij, r) is None  # not the parent's loop
+    torch.testing.assert_close(changed.values_and_gradients(r_ij, r)[0], 2 * kernel.W(r))
+
 
 @pytest.mark.parametrize("name", KERNEL_NAMES)
 @pytest.mark.parametrize("dim", [2, 3])

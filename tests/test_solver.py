@@ -577,6 +577,8 @@ def test_fused_jacobi_sweep_gives_the_torch_iteration(case, norm, accel):
         assert op.sweep(p0, rhs, p0, st.fluid, ctx.clamp, st.batch, 2, norm == "max") is not None  # it does run
         assert torch.equal(got.iterations, ref.iterations) and got.converged.all()
         assert ref.iterations[0] != ref.iterations[1]  # one scene stops first, its rows frozen
+        if accel == "chebyshev":  # the extrapolation inside the sweep (after the first one) ran
+            assert int(ref.iterations.max()) > settings.chebyshev_delay + 1
         eps = 1e-12 if dtype == torch.float64 else 2e-5
         torch.testing.assert_close(p, p_ref, rtol=eps, atol=eps * float(p_ref.abs().max()))
         torch.testing.assert_close(got.residual, ref.residual, rtol=10 * eps, atol=0)
@@ -584,6 +586,36 @@ def test_fused_jacobi_sweep_gives_the_torch_iteration(case, norm, accel):
         assert float(p[ctx.clamp].min()) >= 0 and bool((p[~st.fluid] == 0).all())
     finally:
         torch.set_num_threads(threads)
+
+
+def test_fused_sweep_keeps_a_nan_residual_and_checks_the_scene_indices():
+    """A NaN in a scene's source shows in its residual with either norm, fused or not (the
+    scene is not reported converged), and the other scene is not touched; scene indices out of
+    range are refused, not read out of bounds by the compiled sweep."""
+    from torchsph import _native
+
+    if _native.load() is None:
+        pytest.skip(f"no C library here: {_native.error()}")
+    scenes = [make_scene("dam_break_2d", spacing=0.1), make_scene("dam_break_2d", spacing=0.1, width=0.3)]
+    sim = Simulation(scenes, source="DI", dt=0.004)
+    sim.step()
+    op, rhs, ctx = _problem_of(sim, 0.004)
+    st = sim.state
+    rhs = rhs.clone()
+    rhs[int((st.fluid & (st.batch == 1)).nonzero()[0])] = float("nan")
+    for norm in ("mean", "max"):
+        got = {}
+        for fused in (False, True):
+            _, got[fused] = relaxed_jacobi(op.apply, op.diag, rhs, torch.zeros_like(rhs),
+                                           JacobiSettings(tol=1e-3, norm=norm, max_iter=20), mask=st.fluid,
+                                           batch=st.batch, num_scenes=2, scale=sim.rho0, clamp=ctx.clamp,
+                                           sweep=op.sweep if fused else None)
+        for info in got.values():
+            assert math.isnan(float(info.residual[1])) and not bool(info.converged[1]), norm
+            assert bool(info.converged[0]) and math.isfinite(float(info.residual[0]))
+        assert torch.equal(got[True].iterations, got[False].iterations)
+    with pytest.raises(ValueError, match=r"batch indices must lie in \[0, 1\)"):
+        op.sweep(rhs, rhs, rhs, st.fluid, ctx.clamp, st.batch, 1, False)
 
 
 def test_compiled_diagonal_equals_the_sparse_products():

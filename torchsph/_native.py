@@ -86,7 +86,7 @@ def _compile() -> str:
 
 
 def disabled() -> bool:
-    """Whether ``TORCHSPH_NO_COMPILE`` asks for pure torch (the search and the operator sums)."""
+    """Whether ``TORCHSPH_NO_COMPILE`` asks for pure torch (the search, the kernels and the operator sums)."""
     return os.environ.get("TORCHSPH_NO_COMPILE", "0") not in ("", "0")
 
 

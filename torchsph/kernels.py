@@ -82,7 +82,9 @@ class Kernel:
         """
         return r_ij * self.dW_over_r(r).unsqueeze(-1)
 
-    compiled_kind: Optional[int] = None  # the kernel's loop in csrc/kernels.c, if it has one
+    # the kernel's loop in csrc/kernels.c, if it has one; read from the class itself, so a subclass
+    # that changes the formulas runs in torch unless it names a loop of its own
+    compiled_kind: Optional[int] = None
 
     def values_and_gradients(self, r_ij: torch.Tensor, r: torch.Tensor, compiled: bool = True):
         """``(W(r) [E], grad(r_ij, r) [E, d])`` of a pair list. For a kernel with a compiled
@@ -95,7 +97,9 @@ class Kernel:
 
     def _compiled(self, r_ij: torch.Tensor, r: torch.Tensor):
         d = r_ij.shape[1] if r_ij.dim() == 2 else 0
-        if (self.compiled_kind is None or r_ij.device.type != "cpu" or d not in (2, 3) or r.shape != r_ij.shape[:1]
+        # the class's own loop: a subclass that changes the kernel does not inherit its parent's
+        kind = type(self).__dict__.get("compiled_kind")
+        if (kind is None or r_ij.device.type != "cpu" or d not in (2, 3) or r.shape != r_ij.shape[:1]
                 or r_ij.dtype not in (torch.float32, torch.float64) or r.dtype != r_ij.dtype
                 or (torch.is_grad_enabled() and (r_ij.requires_grad or r.requires_grad))):
             return None
@@ -105,7 +109,7 @@ class Kernel:
         fn = getattr(lib, f"tsph_kernel_{'f32' if r_ij.dtype == torch.float32 else 'f64'}_{d}")
         r_ij, r = r_ij.contiguous(), r.contiguous()
         W, grad = torch.empty_like(r), torch.empty_like(r_ij)
-        _native.run_split(fn, (r_ij.data_ptr(), r.data_ptr(), self.compiled_kind, self.h, self.norm,
+        _native.run_split(fn, (r_ij.data_ptr(), r.data_ptr(), kind, self.h, self.norm,
                                W.data_ptr(), grad.data_ptr()), r.shape[0])
         return W, grad
 

@@ -14,12 +14,15 @@ Backends (chosen once, by the simulation's ``operator`` setting):
 * ``"scatter"``: gather the sender values and ``index_add_`` them onto the receivers; the plain
   reference path, tested equal to ``"csr"``.
 
-With ``"csr"`` on the CPU, the two sums of the IISPH operator (``pressure_acceleration`` and
-``density_rate``) run as one compiled pass over the pairs each (``torchsph/csrc/pair_sums.c``,
-split over ``torch.get_num_threads()`` threads) where the C library builds; elsewhere, or with
-``TORCHSPH_NO_COMPILE=1``, ``PairSums(..., compiled=False)`` or ``COMPILED_SUMS = False``, as
-the ``d`` sparse products each. Both give the same sums up to rounding (tested); only the
-sparse products give the same bits on a machine without a C compiler.
+With ``"csr"`` on the CPU, the sums of the IISPH operator (``pressure_acceleration``,
+``density_rate``, the diagonal's ``gradient_norms``, the fused ``jacobi_sweep``) and eq. 19's
+``velocity_gradient_along`` run as one compiled pass over the pairs each
+(``torchsph/csrc/pair_sums.c``, split over ``torch.get_num_threads()`` threads) where the C
+library builds; elsewhere, or with ``TORCHSPH_NO_COMPILE=1``, ``PairSums(..., compiled=False)``
+or ``COMPILED_SUMS = False``, as sparse products (and the Jacobi iteration in torch). Both give
+the same sums up to rounding (tested). The kernel values and gradients that ``PairSums(kernel=
+...)`` computes have their own switch, ``torchsph.kernels.COMPILED_KERNELS``: with both off,
+the results are the same bit for bit on every machine, C compiler or not.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from .neighbors import Neighbors
 
 BACKENDS = ("csr", "scatter")
 # the compiled operator sums where they can run (module docstring); False: the sparse products
-# everywhere, which give the same results bit for bit on every machine, C compiler or not
+# everywhere (with kernels.COMPILED_KERNELS also off, the same bits on every machine)
 COMPILED_SUMS = True
 
 
@@ -66,6 +69,7 @@ class PairCSR:
         self._axis_src, self._axis = None, None
         self._ones = {}
         self._blocks = None
+        self._batch_ok = None  # (batch tensor, number of scenes) whose range compiled_sweep has checked
 
     def axis_matrices(self, per_pair: torch.Tensor):
         """One matrix per column of ``per_pair [E, d]`` (e.g. ``gradW_ij``), kept for the
@@ -169,6 +173,12 @@ class PairCSR:
                 or flags.dtype != torch.uint8 or batch.dtype != torch.long):
             return None
         acc, p, rhs, inv, inv_rho2, flags, batch = (t.contiguous() for t in (acc, *vectors, flags, batch))
+        if self._batch_ok is None or self._batch_ok[0] is not batch or self._batch_ok[1] != num_scenes:
+            # the C code indexes err and w by batch: its range is checked once per batch tensor
+            if batch.numel() and not (int(batch.min()) >= 0 and int(batch.max()) < num_scenes):
+                raise ValueError(f"batch indices must lie in [0, {num_scenes}), got "
+                                 f"[{int(batch.min())}, {int(batch.max())}]")
+            self._batch_ok = (batch, num_scenes)
         pb = wb = None
         if extrapolate is not None:
             pb, wb = extrapolate[0].contiguous(), extrapolate[1].to(torch.float64).contiguous()
@@ -219,8 +229,9 @@ class PairSums:
         gradW: ``gradW_ij`` per pair ``[E, d]``, for the gradient sums (optional).
         backend: ``"csr"`` or ``"scatter"`` (module docstring).
         csr: a :class:`PairCSR` of ``nbrs`` to share (built here for ``"csr"`` if not given).
-        compiled: with ``"csr"``, run the IISPH operator's two sums as compiled passes where
-            they can run (the module docstring); ``False``: always the sparse products.
+        compiled: with ``"csr"``, run the compiled passes where they can run (the module
+            docstring) and compute the kernel values with the kernel's compiled loop;
+            ``False``: always the sparse products and the torch kernel methods.
         kernel: the step's kernel: its values ``W_ij`` (:meth:`kernel_values`) and, unless
             ``gradW`` is given, its gradients are computed here, together
             (:meth:`torchsph.kernels.Kernel.values_and_gradients`).

@@ -386,7 +386,7 @@ class Simulation:
         st = self.state
         limit = self.buffers.scene["speed_limit"]
         bad = fast = None
-        if not self._state_is_sane(float(limit.min())):
+        if not self._state_is_sane(self._lowest_speed_limit(limit)):
             bad = ~(torch.isfinite(st.pos).all(1) & torch.isfinite(st.vel).all(1)) & st.fluid
             fast = st.fluid & (st.vel.norm(dim=1) > limit[st.batch])
         for name, solve in solves.items():
@@ -441,6 +441,16 @@ class Simulation:
             psi = wall_pseudo_masses(pos[walls], self.kernel, self.rho0, self.domain, batch=st.batch[walls])
             mass = mass.index_copy(0, walls, psi.to(mass.dtype))
         self.state = st.replace(pos=pos, vel=vel, mass=mass)
+
+    def _lowest_speed_limit(self, limit: torch.Tensor) -> float:
+        """The smallest scene speed limit, read again only when the limits change (a new tensor
+        when a batch drops a scene, or one written in place), so the per-step check stays at
+        one sync."""
+        cached = self.__dict__.get("_limit_min")
+        if cached is None or cached[0] is not limit or cached[1] != limit._version:
+            cached = (limit, limit._version, float(limit.min()) if limit.numel() else math.inf)
+            self.__dict__["_limit_min"] = cached
+        return cached[2]
 
     def _state_is_sane(self, speed_limit: float) -> bool:
         """Whether every position and velocity is finite and no particle is faster than

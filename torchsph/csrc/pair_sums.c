@@ -19,8 +19,8 @@
  *             p'_i = max(p'_i, 0)       (clamp rows)
  *             P'_i = p'_i / rho_i^2     (the next accel pass's input)
  *             e_i = |r_i|, 0 off the unknowns and on a clamp row at p_i <= 0 with r_i > 0
- *           and each scene's sum (or max) of e_i into err[b] (one err array per call; batch
- *           sorted, as the particle state keeps it)
+ *           and each scene's sum (or max; a NaN sticks) of e_i into err[b] (one err array per
+ *           call; b = batch_i must lie in [0, number of scenes), which the caller checks)
  *
  * The dimension d (2 or 3) is part of each function's name. One call handles the rows [r0, r1), so a pool of threads splits the rows between them; the
  * sum over a row's pairs runs in the pair order, so the result does not depend on the split.
@@ -97,6 +97,14 @@
         }                                                                                          \
     }
 
+/* a scene's partial residual into its slot (a scene may come back within a block if batch is
+   not sorted; the state keeps it sorted, and merging costs nothing) */
+#define MERGE(slot, value, use_max)                                                                \
+    do {                                                                                           \
+        if (use_max) { if ((value) > (slot) || (value) != (value)) (slot) = (value); }             \
+        else (slot) += (value);                                                                    \
+    } while (0)
+
 /* flags: bit 0 the row is an unknown (fluid, nonzero diagonal), bit 1 it is clamped (p >= 0) */
 #define SWEEP(NAME, REAL, d)                                                                       \
     void NAME(const int32_t *crow, const int32_t *col, const REAL *grad, const REAL *mass,        \
@@ -133,14 +141,15 @@
             p_out[i] = pn;                                                                         \
             P_out[i] = pn * inv_rho2[i];                                                           \
             if (batch[i] != b) {                                                                   \
-                err[b] = eb;                                                                       \
+                MERGE(err[b], eb, use_max);                                                        \
                 b = batch[i];                                                                      \
                 eb = 0;                                                                            \
             }                                                                                      \
-            if (use_max) { if (ei > eb) eb = ei; }                                                 \
+            /* a NaN residual sticks in the max, as in the sum */                                  \
+            if (use_max) { if (ei > eb || ei != ei) eb = ei; }                                     \
             else eb += ei;                                                                         \
         }                                                                                          \
-        if (r0 < r1) err[b] = eb;                                                                  \
+        if (r0 < r1) MERGE(err[b], eb, use_max);                                                   \
     }
 
 /* the dimension is a compile-time constant, so the inner loops unroll */

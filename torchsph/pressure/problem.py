@@ -71,7 +71,7 @@ class PressureProblem:
 
     def resample(self, v: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
         """Eq. 17: ``v_i + (grad v)_i shift_i``, the velocity ``v`` at positions moved by
-        ``shift``, with eq. 19's gradient (:meth:`velocity_gradient`) over the fluid neighbours
+        ``shift``, with eq. 19's gradient (:meth:`torchsph.pairs.PairSums.velocity_gradient`) over the fluid neighbours
         of ``x(t)`` (wall rows keep ``v``)."""
         fl = self.ctx.fluid.to(v.dtype)
         dv = self.ctx.sums.velocity_gradient_along(v, self.rho.clamp(min=1e-12), shift, weight=fl)
