@@ -214,6 +214,24 @@ def test_compiled_equals_pure_torch_bit_for_bit(dtype, case):
         assert b.sorted_by_receiver() and a.sorted_by_receiver()
 
 
+def test_counting_sort_gives_the_stable_sort_of_the_cell_keys():
+    """The compiled search's grid sorts its keys with a counting sort: the same permutation and
+    keys as torch's stable sort, with scenes and periodic axes, duplicates kept in index order."""
+    backend_ok("cell_list_compiled")
+    from torchsph.neighbors import _Grid
+
+    g = torch.Generator().manual_seed(4)
+    pos = torch.rand(5000, 3, generator=g, dtype=torch.float64)
+    pos[100:200] = pos[100]  # many particles in one cell
+    batch = (torch.arange(5000) >= 2000).long()
+    domain = Domain([0, 0, 0], [1, 1, 1], periodic=[True, False, False])
+    lib = _native.load()
+    for kw in (dict(batch=None, domain=None), dict(batch=batch, domain=domain)):
+        ref = _Grid(pos, 0.05, kw["batch"], kw["domain"], 1)
+        got = _Grid(pos, 0.05, kw["batch"], kw["domain"], 1, counting_sort=lib.tsph_counting_sort)
+        assert got.dense and torch.equal(got.perm, ref.perm) and torch.equal(got.sorted_key, ref.sorted_key)
+
+
 def test_compiled_threads_do_not_change_the_result():
     backend_ok("cell_list_compiled")
     pos = jittered_lattice(14, 3, spacing=0.01, jitter=0.5)

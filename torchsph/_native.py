@@ -118,6 +118,8 @@ def load():
                         fn = getattr(lib, f"tsph_{kind}_{real}_{d}")
                         fn.restype = None
                         fn.argtypes = head + [i64, i64]
+            lib.tsph_counting_sort.restype = None
+            lib.tsph_counting_sort.argtypes = [p, i64, p, p, p]
             for real in ("f32", "f64"):
                 for d in (2, 3):
                     fn = getattr(lib, f"tsph_kernel_{real}_{d}")

@@ -155,7 +155,9 @@ class _Grid:
     a per-cell start table (dense over occupied space) rather than by hashing or searching.
     """
 
-    def __init__(self, pos, radius, batch, domain, sub):
+    def __init__(self, pos, radius, batch, domain, sub, counting_sort=None):
+        """``counting_sort``: the compiled library's ``tsph_counting_sort``, to sort a dense grid's
+        keys in one pass (the same stable order as ``torch.sort``); None: ``torch.sort``."""
         n, d = pos.shape
         self.n, self.d, self.sub = n, d, sub
         dev = pos.device
@@ -183,12 +185,18 @@ class _Grid:
         self.coords, self.ncell, self.wrap = coords, ncell, wrap
         self.batch = batch
         key, cells = _cell_keys(coords, ncell, batch, n, dev)
-        self.sorted_key, self.perm = torch.sort(key, stable=True)  # stable: same order in any batch
         self.dense = cells <= 8 * n + 4096
         if self.dense:
             counts = torch.bincount(key, minlength=cells)
             self.cell_end = torch.cumsum(counts, 0)
             self.cell_start = self.cell_end - counts
+        if self.dense and counting_sort is not None and n:
+            # each particle in index order to the next free slot of its cell: a stable sort
+            key, nxt = key.contiguous(), self.cell_start.clone()  # held by names until the call returns
+            self.perm, self.sorted_key = torch.empty_like(key), torch.empty_like(key)
+            counting_sort(key.data_ptr(), n, nxt.data_ptr(), self.perm.data_ptr(), self.sorted_key.data_ptr())
+        else:
+            self.sorted_key, self.perm = torch.sort(key, stable=True)  # stable: same order in any batch
         self.cells = cells
 
     def _run(self, key_lo: torch.Tensor, key_hi: torch.Tensor):
@@ -326,7 +334,7 @@ def _cell_list_compiled(pos, radius, batch, domain, receivers=None, *, sub: int 
     nr = n if receivers is None else receivers.numel()
     if nr == 0:
         return _empty(n, d, radius, pos)
-    grid = _Grid(pos, radius, batch, domain, sub)
+    grid = _Grid(pos, radius, batch, domain, sub, counting_sort=lib.tsph_counting_sort)
     # every tensor the C code reads is held by a local name (or by grid) until the calls return
     perm, skey = grid.perm.contiguous(), grid.sorted_key.contiguous()
     xs = pos.detach().index_select(0, perm).t().contiguous()  # [d, N]: one array per axis

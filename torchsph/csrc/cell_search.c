@@ -181,5 +181,16 @@ int64_t NAME(const grid_t *g, const T *xs, const T *length, T r2, int64_t s_begi
 DEFINE_SEARCH(tsph_search_f32, float, nearbyintf, sqrtf)
 DEFINE_SEARCH(tsph_search_f64, double, nearbyint, sqrt)
 
+/* A stable counting sort of cell keys: particle i (in index order) goes to the next free slot
+ * of its cell, next[key[i]]++ (next: a copy of the cells' start table, changed here). The same
+ * order as a stable sort by key, in one pass. */
+void tsph_counting_sort(const int64_t *key, int64_t n, int64_t *next, int64_t *perm, int64_t *skey) {
+    for (int64_t i = 0; i < n; ++i) {
+        const int64_t s = next[key[i]]++;
+        perm[s] = i;
+        skey[s] = key[i];
+    }
+}
+
 /* the layout of grid_t, checked from Python before the first call */
 int64_t tsph_grid_size(void) { return (int64_t)sizeof(grid_t); }
