@@ -616,6 +616,12 @@ def test_fused_sweep_keeps_a_nan_residual_and_checks_the_scene_indices():
         assert torch.equal(got[True].iterations, got[False].iterations)
     with pytest.raises(ValueError, match=r"batch indices must lie in \[0, 1\)"):
         op.sweep(rhs, rhs, rhs, st.fluid, ctx.clamp, st.batch, 1, False)
+    # where the sweep's loop cannot run (CUDA, say), it says so before any pass over the pairs
+    op2, _, _ = _problem_of(sim, 0.004)
+    calls = []
+    op2.sums.csr._kernel = lambda kind, *a: None
+    op2.sums.pressure_acceleration = lambda P: calls.append(P)
+    assert op2.sweep(rhs, rhs, rhs, st.fluid, ctx.clamp, st.batch, 2, False) is None and not calls
 
 
 def test_compiled_diagonal_equals_the_sparse_products():

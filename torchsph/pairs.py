@@ -374,6 +374,13 @@ class PairSums:
         return self.csr.compiled_sweep(self.gradW, self.mass, acc, p, rhs, inv, inv_rho2, flags, batch, dt2,
                                        use_max, num_scenes, extrapolate)
 
+    def has_compiled(self, kind: str) -> bool:
+        """Whether the compiled pass ``kind`` of ``csrc/pair_sums.c`` can run on these pairs
+        (the CPU, 32-bit indices, a dtype and dimension it has a loop for, the C library)."""
+        if self.csr is None or self.gradW is None:
+            return False
+        return self.csr._kernel(kind, self.gradW, self.mass) is not None
+
     def uses_compiled(self, *inputs: torch.Tensor) -> bool:
         """Whether the compiled passes are wanted for sums of ``inputs``: the ``"csr"`` layout
         with the kernel gradients, compiled sums on, and no autograd graph to keep (the passes

@@ -42,6 +42,7 @@ class IISPHOperator:
         self.diag = -(self.dt**2) * self.inv_rho2 * ((C * C).sum(1) + mass * g2)
         self._flags = None  # (valid, clamp, flags) of the solve sweeping now
         self._next = None  # (p', P' = p' / rho^2) of the last sweep
+        self._can_sweep = None  # whether the compiled passes of the sweep run on these pairs
 
     def acceleration(self, p: torch.Tensor) -> torch.Tensor:
         """``a^p_i`` ``[N, d]`` (0 on boundary rows: boundary particles carry no pressure)."""
@@ -62,6 +63,10 @@ class IISPHOperator:
         of the accelerations, makes the update in the same loop over the rows, and leaves
         ``p' / rho^2`` for the next iteration's first pass."""
         if not self.sums.uses_compiled(p, rhs):
+            return None
+        if self._can_sweep is None:  # e.g. on CUDA there is no loop: iterate in torch, not half here
+            self._can_sweep = self.sums.has_compiled("sweep") and self.sums.has_compiled("accel")
+        if not self._can_sweep:
             return None
         if self._flags is None or self._flags[0] is not valid or self._flags[1] is not clamp:
             flags = valid.to(torch.uint8)
