@@ -103,6 +103,8 @@ def test_compiled_values_and_gradients_equal_the_torch_methods(name, dim, dtype)
     r_ij[3, 0] = kernel.support  # on the support's edge
     r = r_ij.norm(dim=1)
     W, grad = kernel.values_and_gradients(r_ij, r)
+    if name == "cubic_spline":  # the same operations in the same order: the same bits
+        assert torch.equal(W, kernel.W(r)) and torch.equal(grad, kernel.grad(r_ij, r))
     eps = 1e-6 if dtype == torch.float32 else 1e-13
     torch.testing.assert_close(W, kernel.W(r), rtol=eps, atol=eps * float(kernel.W(r).abs().max()))
     ref = kernel.grad(r_ij, r)

@@ -12,31 +12,41 @@
  */
 #include <stdint.h>
 
+/* The operations follow the torch methods' order and grouping (kernels.py): W from q = r / h,
+ * the gradient factor from q = r * (1 / h), the constants formed in double as Python forms them
+ * and rounded to REAL once. The cubic spline then gives the torch methods' bits (tested);
+ * Wendland's W differs in the last bit where torch's pow(t, 4) rounds otherwise than
+ * (t t)(t t). A systematic difference matters: W's q taken from the reciprocal, about 1e-16
+ * smaller, made the VD dam break of docs/results.md diverge at 4.5 s in five of five runs where
+ * the torch kernel finished in five of five. */
 #define KERNEL(NAME, REAL, d)                                                                      \
     void NAME(const REAL *rij, const REAL *dist, int64_t kind, double h, double norm, REAL *W,    \
               REAL *grad, int64_t e0, int64_t e1) {                                               \
-        const REAL inv_h = (REAL)(1.0 / h), c = (REAL)norm, cg = (REAL)(norm / (h * h));           \
+        const REAL hh = (REAL)h, inv_h = (REAL)(1.0 / h), c = (REAL)norm;                          \
+        const double cg = norm / (h * h);                                                          \
+        const REAL a1 = (REAL)(2.25 * cg), a0 = (REAL)(3.0 * cg), a2 = (REAL)(-0.75 * cg);         \
+        const REAL b0 = (REAL)(-0.5 / h), b1 = (REAL)(-5.0 * cg);                                  \
         for (int64_t e = e0; e < e1; ++e) {                                                        \
-            const REAL q = dist[e] * inv_h;                                                        \
+            const REAL qw = dist[e] / hh; /* W's q, as W(r) = norm f(r / h) */                    \
             REAL w, f;                                                                             \
             if (kind == 0) {                                                                       \
+                REAL tw = (REAL)2 - qw;                                                            \
+                tw = tw > 0 ? tw : 0;                                                              \
+                w = qw < 1 ? (REAL)1 - (REAL)1.5 * (qw * qw) + (REAL)0.75 * (qw * qw * qw)          \
+                           : (REAL)0.25 * (tw * tw * tw);                                          \
+                const REAL q = dist[e] * inv_h; /* the gradient's q, as dW_over_r forms it */      \
                 REAL t = (REAL)2 - q;                                                              \
                 t = t > 0 ? t : 0;                                                                 \
-                if (q < 1) {                                                                       \
-                    w = (REAL)1 - (REAL)1.5 * q * q + (REAL)0.75 * q * q * q;                      \
-                    f = (REAL)2.25 * q - (REAL)3;                                                  \
-                } else {                                                                           \
-                    w = (REAL)0.25 * t * t * t;                                                    \
-                    f = (REAL)-0.75 * t * t / q;                                                   \
-                }                                                                                  \
+                f = q < 1 ? q * a1 - a0 : (t * t) * a2 / (q > 1 ? q : (REAL)1);                    \
             } else {                                                                               \
-                REAL t = (REAL)1 - (REAL)0.5 * q;                                                  \
+                REAL tw = (REAL)1 - (REAL)0.5 * qw;                                                \
+                tw = tw > 0 ? tw : 0;                                                              \
+                w = (tw * tw) * (tw * tw) * ((REAL)2 * qw + (REAL)1);                              \
+                REAL t = dist[e] * b0 + (REAL)1;                                                   \
                 t = t > 0 ? t : 0;                                                                 \
-                w = t * t * t * t * ((REAL)2 * q + (REAL)1);                                       \
-                f = (REAL)-5 * t * t * t;                                                          \
+                f = (t * t * t) * b1;                                                              \
             }                                                                                      \
             W[e] = c * w;                                                                          \
-            f *= cg;                                                                               \
             for (int64_t a = 0; a < d; ++a) grad[e * d + a] = rij[e * d + a] * f;                  \
         }                                                                                          \
     }
