@@ -151,6 +151,15 @@ def error() -> Optional[str]:
     return _error
 
 
+def run_calls(fn, calls, threads: Optional[int] = None) -> list:
+    """``[fn(*args) for args in calls]``, on a pool of ``threads`` threads (default one per
+    call) where there is more than one call and more than one thread; the results in order."""
+    threads = len(calls) if threads is None else threads
+    if threads <= 1 or len(calls) <= 1:
+        return [fn(*args) for args in calls]
+    return list(pool(threads).map(lambda args: fn(*args), calls))
+
+
 def run_split(fn, head, total: int, tail=(), min_size: int = 50_000) -> None:
     """``fn(*head, start, end, *tail)`` over ``[0, total)`` split into one range per torch
     thread (a single call below ``min_size``, where a thread handoff costs more than it saves)."""
@@ -158,9 +167,4 @@ def run_split(fn, head, total: int, tail=(), min_size: int = 50_000) -> None:
 
     threads = max(1, torch.get_num_threads()) if total >= min_size else 1
     bounds = [total * k // threads for k in range(threads + 1)]
-    calls = [(*head, a, b, *tail) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
-    if len(calls) <= 1:
-        for c in calls:
-            fn(*c)
-        return
-    list(pool(len(calls)).map(lambda c: fn(*c), calls))
+    run_calls(fn, [(*head, a, b, *tail) for a, b in zip(bounds[:-1], bounds[1:]) if b > a])

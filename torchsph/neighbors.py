@@ -363,9 +363,8 @@ def _cell_list_compiled(pos, radius, batch, domain, receivers=None, *, sub: int 
     ranges = list(zip(blocks[:-1], blocks[1:]))
 
     def run_all(*out):
-        if threads == 1 or len(ranges) == 1:
-            return [search(ctypes.byref(g), xs.data_ptr(), length.data_ptr(), r2, s, e, *out) for s, e in ranges]
-        return list(_native.pool(threads).map(lambda se: search(ctypes.byref(g), xs.data_ptr(), length.data_ptr(), r2, *se, *out), ranges))
+        head = (ctypes.byref(g), xs.data_ptr(), length.data_ptr(), r2)
+        return _native.run_calls(search, [(*head, s, e, *out) for s, e in ranges], threads)
 
     counts = torch.zeros(nr, dtype=torch.long)
     run_all(counts.data_ptr(), None, None, None, None, None)

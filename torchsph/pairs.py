@@ -118,10 +118,7 @@ class PairCSR:
             calls = [(*args, r0, r1) for r0, r1 in blocks]
         else:
             calls = [(*args, *per_block(k), r0, r1) for k, (r0, r1) in enumerate(blocks)]
-        if len(calls) == 1:
-            fn(*calls[0])
-        else:
-            list(_native.pool(len(calls)).map(lambda a: fn(*a), calls))
+        _native.run_calls(fn, calls)
 
     def compiled(self, kind: str, grad: torch.Tensor, mass: torch.Tensor, x: torch.Tensor):
         """The compiled pass ``kind`` (``"accel"`` or ``"rate"``, see ``csrc/pair_sums.c``) over

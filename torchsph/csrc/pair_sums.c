@@ -42,19 +42,26 @@
         }                                                                                          \
     }
 
+/* row i's density rate sum_j m_j (v_i - v_j) . gradW_ij into the REAL `sum` (crow, col, grad
+   and mass from the enclosing function): the one loop of the rate and sweep passes */
+#define RATE_ROW(REAL, d, v, i, sum)                                                               \
+    do {                                                                                           \
+        const REAL *vi_ = (v) + (i) * d;                                                           \
+        for (int64_t e = crow[i]; e < crow[(i) + 1]; ++e) {                                        \
+            const int64_t j = col[e];                                                              \
+            const REAL *vj_ = (v) + j * d;                                                         \
+            REAL dot = 0;                                                                          \
+            for (int64_t a = 0; a < d; ++a) dot += (vi_[a] - vj_[a]) * grad[e * d + a];            \
+            (sum) += mass[j] * dot;                                                                \
+        }                                                                                          \
+    } while (0)
+
 #define RATE(NAME, REAL, d)                                                                        \
     void NAME(const int32_t *crow, const int32_t *col, const REAL *grad, const REAL *mass,        \
               const REAL *v, REAL *out, int64_t r0, int64_t r1) {                                 \
         for (int64_t i = r0; i < r1; ++i) {                                                        \
             REAL acc = 0;                                                                          \
-            const REAL *vi = v + i * d;                                                            \
-            for (int64_t e = crow[i]; e < crow[i + 1]; ++e) {                                      \
-                const int64_t j = col[e];                                                          \
-                const REAL *vj = v + j * d;                                                        \
-                REAL dot = 0;                                                                      \
-                for (int64_t a = 0; a < d; ++a) dot += (vi[a] - vj[a]) * grad[e * d + a];          \
-                acc += mass[j] * dot;                                                              \
-            }                                                                                      \
+            RATE_ROW(REAL, d, v, i, acc);                                                          \
             out[i] = acc;                                                                          \
         }                                                                                          \
     }
@@ -112,20 +119,14 @@
               const REAL *inv_rho2, const uint8_t *flags, const int64_t *batch, double dt2,      \
               int64_t use_max, const REAL *pb, const double *wb, REAL *p_out, REAL *P_out,         \
               double *err, int64_t r0, int64_t r1) {                                               \
-        /* each scene's sum builds up in a local (batch is sorted), written once per scene:     \
-           no store per row into err, which other threads' err arrays may share a line with */  \
+        /* each scene's sum builds up in a local and is merged into err when the scene changes  \
+           (once per scene, batch being sorted): no store per row into err, which other       \
+           threads' err arrays may share a cache line with */                                  \
         int64_t b = r0 < r1 ? batch[r0] : 0;                                                       \
         double eb = 0;                                                                             \
         for (int64_t i = r0; i < r1; ++i) {                                                        \
-            const REAL *ai = acc + i * d;                                                          \
             REAL s = 0;                                                                            \
-            for (int64_t e = crow[i]; e < crow[i + 1]; ++e) {                                      \
-                const int64_t j = col[e];                                                          \
-                const REAL *aj = acc + j * d;                                                      \
-                REAL dot = 0;                                                                      \
-                for (int64_t a = 0; a < d; ++a) dot += (ai[a] - aj[a]) * grad[e * d + a];          \
-                s += mass[j] * dot;                                                                \
-            }                                                                                      \
+            RATE_ROW(REAL, d, acc, i, s);                                                          \
             const REAL Ap = (REAL)dt2 * s;                                                         \
             const REAL r = rhs[i] - Ap;                                                            \
             const uint8_t f = flags[i];                                                            \

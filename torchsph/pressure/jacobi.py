@@ -129,8 +129,7 @@ def relaxed_jacobi(
         rho = torch.full((num_scenes,), settings.chebyshev_rho, dtype=p.dtype, device=p.device)
         err_delay = None
     use_max = settings.norm == "max"
-    # the clamp as one maximum: 0 on the clamp rows, -inf elsewhere
-    lower = None if clamp is None else torch.where(clamp, torch.zeros_like(p), torch.full_like(p, -torch.inf))
+    lower = None  # the clamp as one maximum (0 on the clamp rows, -inf elsewhere), made at first use
     delay = settings.chebyshev_delay
     sweeps = 0  # updates made, in every scene still iterating
     while True:
@@ -174,8 +173,10 @@ def relaxed_jacobi(
         if chebyshev:
             p_new, p_before, weight, rho, err_delay = _chebyshev(
                 p_new, p, p_before, weight, rho, err, err_delay, sweeps, settings, batch)
-        if lower is not None:
-            p_new = torch.maximum(p_new, lower)  # the clamp rows at p >= 0
+        if clamp is not None:  # the clamp rows at p >= 0 (the fused plain sweep clamps in its own pass)
+            if lower is None:
+                lower = torch.where(clamp, torch.zeros_like(p), torch.full_like(p, -torch.inf))
+            p_new = torch.maximum(p_new, lower)
         if fused is None:
             p = torch.where(active[batch] & valid, p_new, p)
         else:  # the sweep left p on the rows that are not unknowns (0, and 0 extrapolated)
