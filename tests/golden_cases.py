@@ -105,17 +105,18 @@ def _cli_generate():
 
 
 def run_case(name):
-    """Case ``name`` on the sparse-product sums and the torch kernels: the compiled passes
+    """Case ``name`` on the sparse-product sums, the torch kernels and the torch wall
+    constraint: the compiled passes
     (tested equal to rounding in test_ops.py, test_kernels.py and test_solver.py) exist only where
     a C compiler does, and the stored bits must hold everywhere."""
-    from torchsph import kernels, pairs
+    from torchsph import boundary, kernels, pairs
 
-    saved = pairs.COMPILED_SUMS, kernels.COMPILED_KERNELS
-    pairs.COMPILED_SUMS = kernels.COMPILED_KERNELS = False
+    saved = pairs.COMPILED_SUMS, kernels.COMPILED_KERNELS, boundary.COMPILED_WALLS
+    pairs.COMPILED_SUMS = kernels.COMPILED_KERNELS = boundary.COMPILED_WALLS = False
     try:
         return _cases()[name]()
     finally:
-        pairs.COMPILED_SUMS, kernels.COMPILED_KERNELS = saved
+        pairs.COMPILED_SUMS, kernels.COMPILED_KERNELS, boundary.COMPILED_WALLS = saved
 
 
 def names():

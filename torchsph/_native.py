@@ -1,6 +1,7 @@
 """The optional compiled inner loops: the cell-list search (``torchsph/csrc/cell_search.c``), the
-kernel values and gradients of the pairs (``torchsph/csrc/kernels.c``) and the pair sums of the
-IISPH operator with the fused Jacobi sweep (``torchsph/csrc/pair_sums.c``).
+kernel values and gradients of the pairs (``torchsph/csrc/kernels.c``), the pair sums of the
+IISPH operator with the fused Jacobi sweep (``torchsph/csrc/pair_sums.c``) and the wall
+constraint (``torchsph/csrc/walls.c``).
 
 Plain C, no Python or torch headers: they compile into one library in about a second with the
 system C compiler (``$CC``, else ``cc``) on first use, cached under ``$TORCHSPH_CACHE_DIR``
@@ -22,7 +23,7 @@ import tempfile
 import threading
 from typing import Optional
 
-_SOURCES = [os.path.join(os.path.dirname(__file__), "csrc", name) for name in ("cell_search.c", "pair_sums.c", "kernels.c")]
+_SOURCES = [os.path.join(os.path.dirname(__file__), "csrc", name) for name in ("cell_search.c", "pair_sums.c", "kernels.c", "walls.c")]
 _FLAGS = ["-O3", "-fPIC", "-shared", "-std=c99", "-ffp-contract=off", "-fno-math-errno"]
 
 _lock = threading.Lock()
@@ -110,7 +111,7 @@ def load():
                 fn = getattr(lib, name)
                 fn.restype = i64
                 fn.argtypes = [ctypes.POINTER(Grid), p, p, real, i64, i64, p, p, p, p, p, p]
-            args = {"accel": [p] * 6, "rate": [p] * 6, "diag": [p] * 7, "shift": [p] * 8,
+            args = {"accel": [p] * 6, "rate": [p] * 6, "diag": [p] * 9, "shift": [p] * 8,
                     "sweep": [p] * 11 + [ctypes.c_double, i64, p, p, p, p, p]}
             for kind, head in args.items():
                 for real in ("f32", "f64"):
@@ -125,6 +126,11 @@ def load():
                     fn = getattr(lib, f"tsph_kernel_{real}_{d}")
                     fn.restype = None
                     fn.argtypes = [p, p, i64, ctypes.c_double, ctypes.c_double, p, p, i64, i64]
+            for real in ("f32", "f64"):
+                for d in (2, 3):
+                    fn = getattr(lib, f"tsph_walls_{real}_{d}")
+                    fn.restype = i64
+                    fn.argtypes = [p] * 6 + [ctypes.c_double, i64, p, p, i64, i64]
             _lib = lib
         except (OSError, RuntimeError, FileNotFoundError) as exc:
             _error = str(exc)
@@ -160,11 +166,12 @@ def run_calls(fn, calls, threads: Optional[int] = None) -> list:
     return list(pool(threads).map(lambda args: fn(*args), calls))
 
 
-def run_split(fn, head, total: int, tail=(), min_size: int = 50_000) -> None:
+def run_split(fn, head, total: int, tail=(), min_size: int = 50_000) -> list:
     """``fn(*head, start, end, *tail)`` over ``[0, total)`` split into one range per torch
-    thread (a single call below ``min_size``, where a thread handoff costs more than it saves)."""
+    thread (a single call below ``min_size``, where a thread handoff costs more than it saves);
+    the calls' results in order."""
     import torch
 
     threads = max(1, torch.get_num_threads()) if total >= min_size else 1
     bounds = [total * k // threads for k in range(threads + 1)]
-    run_calls(fn, [(*head, a, b, *tail) for a, b in zip(bounds[:-1], bounds[1:]) if b > a])
+    return run_calls(fn, [(*head, a, b, *tail) for a, b in zip(bounds[:-1], bounds[1:]) if b > a])

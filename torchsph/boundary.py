@@ -10,12 +10,16 @@ from typing import List, Optional, Sequence
 
 import torch
 
+from . import _native
 from .domain import outside_box
 from .kernels import Kernel
 from .neighbors import find_neighbors
 from .ops import boundary_volume
 
 EXIT_POLICIES = ("error", "remove")
+# the wall constraint's compiled loop (csrc/walls.c) where it runs; off: the torch passes of
+# keep_out_of_walls, the reference (the golden runs pin it off)
+COMPILED_WALLS = True
 
 
 class ParticleLeftDomain(ValueError):
@@ -34,8 +38,10 @@ def wall_pseudo_masses(wall_pos: torch.Tensor, kernel: Kernel, rho0: float, doma
 def leaving(state, lower: torch.Tensor, upper: torch.Tensor, periodic: Sequence[bool]) -> torch.Tensor:
     """``[N]`` bool: fluid particles outside their scene's box (``lower``, ``upper``: ``[B, d]``)
     on a non-periodic axis."""
+    if lower.shape[0] == 1:  # one scene: its box broadcast, no gather
+        return outside_box(state.pos, lower[0], upper[0], periodic) & state.fluid
     b = state.batch
-    return outside_box(state.pos, lower[b], upper[b], periodic) & state.fluid
+    return outside_box(state.pos, lower.index_select(0, b), upper.index_select(0, b), periodic) & state.fluid
 
 
 def scene_row(state, k: int):
@@ -162,6 +168,37 @@ class Rotation(WallMotion):
 # ----------------------------------------------------------------------- wall constraint
 
 
+def _keep_out_compiled(pos, vel, nbrs, wall, domain, min_distance: float, passes: int):
+    """:func:`keep_out_of_walls` as one compiled pass over the pairs (``csrc/walls.c``), or
+    ``None`` where it cannot run: not the CPU, a periodic domain, a dtype or dimension it has
+    no loop for, an autograd graph to keep, a wall particle among the receivers, no C library."""
+    n, d = pos.shape
+    if (pos.device.type != "cpu" or d not in (2, 3) or pos.dtype not in (torch.float32, torch.float64)
+            or not (pos.dtype == vel.dtype == nbrs.r_ij.dtype == nbrs.distance.dtype)
+            or (domain is not None and domain.any_periodic) or pos.requires_grad or vel.requires_grad
+            or nbrs.r_ij.requires_grad or not nbrs.sorted_by_receiver()):
+        return None
+    lib = _native.load()
+    if lib is None:
+        return None
+    counts = nbrs.counts()
+    recv = counts.nonzero().squeeze(1)
+    if bool(wall.index_select(0, recv).any()):  # a wall receiver's position would move while read
+        return None
+    ptr = torch.zeros(recv.numel() + 1, dtype=torch.long)
+    torch.cumsum(counts.index_select(0, recv), 0, out=ptr[1:])
+    # every tensor the C code reads is held by a local name until the calls return
+    pos, vel = pos.clone(memory_format=torch.contiguous_format), vel.clone(memory_format=torch.contiguous_format)
+    j, rij, dist = nbrs.j.contiguous(), nbrs.r_ij.contiguous(), nbrs.distance.contiguous()
+    flags = wall.contiguous()  # torch stores a bool as one byte, 0 or 1
+    real = "f32" if pos.dtype == torch.float32 else "f64"
+    fn = getattr(lib, f"tsph_walls_{real}_{d}")
+    head = [t.data_ptr() for t in (ptr, recv, j, flags, rij, dist)] + [float(min_distance), int(passes),
+                                                                       pos.data_ptr(), vel.data_ptr()]
+    corrected = _native.run_split(fn, head, recv.numel(), min_size=4096)
+    return pos, vel, int(sum(corrected))
+
+
 def keep_out_of_walls(pos: torch.Tensor, vel: torch.Tensor, nbrs, wall: torch.Tensor, domain, min_distance: float,
                       passes: int = 4):
     """A fluid particle may not come closer than ``min_distance`` to a wall particle along the
@@ -174,6 +211,10 @@ def keep_out_of_walls(pos: torch.Tensor, vel: torch.Tensor, nbrs, wall: torch.Te
     that, so up to ``passes`` passes run, until none is left. At rest (the fluid ``1.1 h`` from
     the walls) nothing changes. ``pos``: the positions after the step (walls where they have
     moved to). Returns ``(pos, vel, number of particles corrected)``."""
+    if COMPILED_WALLS:
+        out = _keep_out_compiled(pos, vel, nbrs, wall, domain, min_distance, passes)
+        if out is not None:
+            return out
     e = wall.index_select(0, nbrs.j).nonzero().squeeze(1)  # fluid-wall pairs
     if e.numel() == 0:
         return pos, vel, 0

@@ -92,5 +92,7 @@ class Domain:
 def outside_box(x: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, periodic: Sequence[bool]) -> torch.Tensor:
     """Boolean ``[N]``: points ``x [N, d]`` below ``lower`` or above ``upper`` (``[d]`` or per point
     ``[N, d]``) on an axis that is not periodic."""
-    mask = torch.tensor(tuple(periodic), dtype=torch.bool, device=x.device)
-    return (((x < lower) | (x > upper)) & ~mask).any(dim=-1)
+    out = (x < lower) | (x > upper)
+    if any(periodic):
+        out = out & ~torch.tensor(tuple(periodic), dtype=torch.bool, device=x.device)
+    return out.any(dim=-1)

@@ -132,17 +132,26 @@ class PairCSR:
         self._run(fn, [t.data_ptr() for t in (self.crow, self.col, grad, mass, x, out)])
         return out
 
-    def compiled_diag(self, grad: torch.Tensor, mass: torch.Tensor, weight: torch.Tensor):
-        """``(C, g2)`` with ``C_i = sum_j mass_j grad_ij`` ``[N, d]`` and
-        ``g2_i = sum_j weight_j |grad_ij|^2`` ``[N]`` in one compiled pass, or ``None``."""
+    def compiled_diag(self, grad: torch.Tensor, mass: torch.Tensor, weight: torch.Tensor,
+                      v: Optional[torch.Tensor] = None):
+        """``(C, g2, rate)`` with ``C_i = sum_j mass_j grad_ij`` ``[N, d]``,
+        ``g2_i = sum_j weight_j |grad_ij|^2`` ``[N]`` and, given ``v [N, d]``, its density rate
+        (:meth:`compiled` ``"rate"``'s bits; else None) in one compiled pass, or ``None``."""
         fn = self._kernel("diag", grad, mass)
         if fn is None or weight.shape != mass.shape or weight.dtype != mass.dtype:
+            return None
+        if v is not None and (v.shape != (self.n, grad.shape[1]) or v.dtype != grad.dtype):
             return None
         weight = weight.contiguous()
         C = torch.empty((self.n, grad.shape[1]), dtype=grad.dtype)
         g2 = torch.empty(self.n, dtype=grad.dtype)
-        self._run(fn, [t.data_ptr() for t in (self.crow, self.col, grad, mass, weight, C, g2)])
-        return C, g2
+        rate = None
+        if v is not None:
+            v, rate = v.contiguous(), torch.empty(self.n, dtype=grad.dtype)
+        ptrs = [t.data_ptr() for t in (self.crow, self.col, grad, mass, weight)]
+        ptrs += [None if v is None else v.data_ptr(), C.data_ptr(), g2.data_ptr(), None if rate is None else rate.data_ptr()]
+        self._run(fn, ptrs)
+        return C, g2, rate
 
     def compiled_shift(self, grad, weight, v, s, inv_rho):
         """``(1/rho_i) sum_j weight_j (v_j - v_i) (grad_ij . s_i)`` ``[N, d]`` in one compiled pass
@@ -352,15 +361,17 @@ class PairSums:
         out = self._compiled("rate", v)
         return out if out is not None else (self.C * v).sum(1) - self.grad_dot(v.contiguous())
 
-    def gradient_norms(self, weight: torch.Tensor):
+    def gradient_norms(self, weight: torch.Tensor, v: Optional[torch.Tensor] = None):
         """``(C, g2)``: :attr:`C` and ``g2_i = sum_j weight_j |gradW_ij|^2`` ``[N]`` (the
-        ingredients of the IISPH diagonal), one compiled pass where it runs."""
-        if self.uses_compiled(weight):
-            out = self.csr.compiled_diag(self.gradW, self.mass, weight)
+        ingredients of the IISPH diagonal), one compiled pass where it runs. Given a velocity
+        ``v [N, d]``: ``(C, g2, density_rate(v))``, all three from the one pass."""
+        if self.uses_compiled(weight) and (v is None or self.uses_compiled(v)):
+            out = self.csr.compiled_diag(self.gradW, self.mass, weight, v)
             if out is not None:
                 self._C = out[0]
-                return out
-        return self.C, self.sum((self.gradW * self.gradW).sum(1), weight)
+                return out[:2] if v is None else out
+        out = self.C, self.sum((self.gradW * self.gradW).sum(1), weight)
+        return out if v is None else (*out, self.density_rate(v))
 
     def jacobi_sweep(self, acc, p, rhs, inv, inv_rho2, flags, batch, dt2: float, use_max: bool, num_scenes: int,
                      extrapolate=None):

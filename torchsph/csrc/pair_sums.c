@@ -9,6 +9,7 @@
  *   accel:  a_i = -sum_j m_j (P_i + P_j) gradW_ij            (P = p / rho^2, 0 on wall rows)
  *   rate:   r_i =  sum_j m_j (v_i - v_j) . gradW_ij
  *   diag:   C_i = sum_j m_j gradW_ij,  g2_i = sum_j w_j |gradW_ij|^2     (w: the fluid senders' m)
+ *           and, given a velocity, its rate r_i in the same loop (bit for bit the rate pass's)
  *   shift:  u_i = (1/rho_i) sum_j w_j (v_j - v_i) (gradW_ij . s_i)        (w: m_j times a weight)
  *           the velocity gradient of eq. 19 applied to the shift s_i, without the d x d tensor
  *   sweep:  the rate pass of A p = dt^2 rate(a) on the accelerations a of the pass before, and in
@@ -66,24 +67,41 @@
         }                                                                                          \
     }
 
+/* row i's C_i and g2_i, and with WITH_RATE its density rate of v exactly as RATE_ROW sums it */
+#define DIAG_ROW(REAL, d, i, WITH_RATE)                                                            \
+    do {                                                                                           \
+        REAL acc[3] = {0, 0, 0}, q = 0, sum = 0;                                                   \
+        const REAL *vi_ = WITH_RATE ? v + (i) * d : 0;                                             \
+        for (int64_t e = crow[i]; e < crow[(i) + 1]; ++e) {                                        \
+            const int64_t j = col[e];                                                              \
+            const REAL *gr = grad + e * d;                                                         \
+            REAL n2 = 0;                                                                           \
+            for (int64_t a = 0; a < d; ++a) {                                                      \
+                acc[a] += mass[j] * gr[a];                                                         \
+                n2 += gr[a] * gr[a];                                                               \
+            }                                                                                      \
+            q += wf[j] * n2;                                                                       \
+            if (WITH_RATE) {                                                                       \
+                const REAL *vj_ = v + j * d;                                                       \
+                REAL dot = 0;                                                                      \
+                for (int64_t a = 0; a < d; ++a) dot += (vi_[a] - vj_[a]) * gr[a];                  \
+                sum += mass[j] * dot;                                                              \
+            }                                                                                      \
+        }                                                                                          \
+        for (int64_t a = 0; a < d; ++a) C[(i) * d + a] = acc[a];                                   \
+        g2[i] = q;                                                                                 \
+        if (WITH_RATE) rate[i] = sum;                                                              \
+    } while (0)
+
+/* the diagonal's sums; with v (not NULL) also the density rate of v into rate, so that the
+   predicted density of the step's v* costs no pass of its own */
 #define DIAG(NAME, REAL, d)                                                                        \
     void NAME(const int32_t *crow, const int32_t *col, const REAL *grad, const REAL *mass,        \
-              const REAL *wf, REAL *C, REAL *g2, int64_t r0, int64_t r1) {                        \
-        for (int64_t i = r0; i < r1; ++i) {                                                        \
-            REAL acc[3] = {0, 0, 0}, q = 0;                                                        \
-            for (int64_t e = crow[i]; e < crow[i + 1]; ++e) {                                      \
-                const int64_t j = col[e];                                                          \
-                const REAL *gr = grad + e * d;                                                     \
-                REAL n2 = 0;                                                                       \
-                for (int64_t a = 0; a < d; ++a) {                                                  \
-                    acc[a] += mass[j] * gr[a];                                                     \
-                    n2 += gr[a] * gr[a];                                                           \
-                }                                                                                  \
-                q += wf[j] * n2;                                                                   \
-            }                                                                                      \
-            for (int64_t a = 0; a < d; ++a) C[i * d + a] = acc[a];                                 \
-            g2[i] = q;                                                                             \
-        }                                                                                          \
+              const REAL *wf, const REAL *v, REAL *C, REAL *g2, REAL *rate, int64_t r0, int64_t r1) { \
+        if (v)                                                                                     \
+            for (int64_t i = r0; i < r1; ++i) DIAG_ROW(REAL, d, i, 1);                             \
+        else                                                                                       \
+            for (int64_t i = r0; i < r1; ++i) DIAG_ROW(REAL, d, i, 0);                             \
     }
 
 #define SHIFT(NAME, REAL, d)                                                                       \

@@ -16,6 +16,8 @@ application is two passes over the pairs. The diagonal, for the Jacobi update, i
 
 from __future__ import annotations
 
+from typing import Optional
+
 import torch
 
 from ..pairs import PairSums
@@ -29,16 +31,21 @@ class IISPHOperator:
         rho: densities ``[N]`` (only fluid rows are read).
         fluid: fluid mask ``[N]``.
         dt: the time step.
+        v: a velocity ``[N, d]`` whose density rate the caller will ask for (the step's ``v*``):
+            made in the diagonal's pass, which saves a pass over the pairs.
     """
 
-    def __init__(self, sums: PairSums, rho: torch.Tensor, fluid: torch.Tensor, dt: float):
+    def __init__(self, sums: PairSums, rho: torch.Tensor, fluid: torch.Tensor, dt: float,
+                 v: Optional[torch.Tensor] = None):
         self.sums = sums
         self.dt = float(dt)
         self.fluid = fluid
         fl = fluid.to(rho.dtype)
         self.inv_rho2 = fl / (rho * rho)  # 1 / rho_i^2 on fluid rows, 0 on boundary rows
         mass = sums.mass
-        C, g2 = sums.gradient_norms(mass * fl)  # g2_i = sum_{j fluid} m_j |gradW_ij|^2
+        # g2_i = sum_{j fluid} m_j |gradW_ij|^2; with v, its density rate from the same pass
+        C, g2, *rate = sums.gradient_norms(mass * fl, v)
+        self._rate = (v, v._version, rate[0]) if v is not None else None
         self.diag = -(self.dt**2) * self.inv_rho2 * ((C * C).sum(1) + mass * g2)
         self._flags = None  # (valid, clamp, flags) of the solve sweeping now
         self._next = None  # (p', P' = p' / rho^2) of the last sweep
@@ -50,6 +57,8 @@ class IISPHOperator:
 
     def density_rate(self, v: torch.Tensor) -> torch.Tensor:
         """``sum_j m_j (v_i - v_j) . gradW_ij`` ``[N]`` (boundary velocities as given)."""
+        if self._rate is not None and self._rate[0] is v and self._rate[1] == v._version:  # v* as given
+            return self._rate[2]
         return self.sums.density_rate(v)
 
     def apply(self, p: torch.Tensor) -> torch.Tensor:

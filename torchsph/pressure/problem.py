@@ -31,7 +31,7 @@ class PressureProblem:
                  warm: Dict[str, torch.Tensor], timer: PhaseTimer, record_history: bool = False):
         self.ctx, self.v_star, self.config, self.warm, self.timer = ctx, v_star, config, warm, timer
         self.record_history = record_history
-        self.op = IISPHOperator(ctx.sums, ctx.rho, ctx.fluid, ctx.dt)
+        self.op = IISPHOperator(ctx.sums, ctx.rho, ctx.fluid, ctx.dt, v=v_star)
         self.dt, self.rho, self.rho0 = ctx.dt, ctx.rho, ctx.rho0
         self.fluid_col = ctx.fluid_col
 
