@@ -624,6 +624,30 @@ def test_fused_sweep_keeps_a_nan_residual_and_checks_the_scene_indices():
     assert op2.sweep(rhs, rhs, rhs, st.fluid, ctx.clamp, st.batch, 2, False) is None and not calls
 
 
+@pytest.mark.parametrize("fused", [False, True], ids=["torch loop", "fused sweep"])
+def test_acceleration_after_a_solve_is_the_last_applications(fused):
+    """The pressure acceleration of a solve's result is the one its last operator application
+    made: no pass of its own, the bits of a fresh one (two scenes stopping at different
+    iterations); a new or rewritten p gets a fresh one."""
+    scenes = [make_scene("dam_break_2d", spacing=0.05), make_scene("dam_break_2d", spacing=0.05, width=0.3, height=0.3)]
+    sim = Simulation(scenes, source="DI", dt=0.004)
+    sim.step()
+    op, rhs, ctx = _problem_of(sim, 0.004)
+    st = sim.state
+    p, info = relaxed_jacobi(op.apply, op.diag, rhs, torch.zeros_like(rhs), JacobiSettings(tol=1e-4, max_iter=60),
+                             mask=st.fluid, batch=st.batch, num_scenes=2, scale=sim.rho0, clamp=ctx.clamp,
+                             sweep=op.sweep if fused else None)
+    assert int(info.iterations[0]) != int(info.iterations[1])
+    passes, accel_pass = [], op.sums.pressure_acceleration
+    op.sums.pressure_acceleration = lambda P: passes.append(P) or accel_pass(P)
+    a = op.acceleration(p)
+    assert not passes and torch.equal(a, accel_pass(p * op.inv_rho2))
+    q = p.clone()
+    assert torch.equal(op.acceleration(q), a) and len(passes) == 1
+    q.mul_(2.0)
+    assert torch.equal(op.acceleration(q), accel_pass(q * op.inv_rho2)) and len(passes) == 2
+
+
 def test_compiled_diagonal_equals_the_sparse_products():
     """The IISPH diagonal's ingredients (C_i, and the sum of the fluid senders' m_j |gradW_ij|^2)
     as one compiled pass give the sparse products' diagonal and C."""

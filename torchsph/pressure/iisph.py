@@ -49,11 +49,22 @@ class IISPHOperator:
         self.diag = -(self.dt**2) * self.inv_rho2 * ((C * C).sum(1) + mass * g2)
         self._flags = None  # (valid, clamp, flags) of the solve sweeping now
         self._next = None  # (p', P' = p' / rho^2) of the last sweep
+        self._acc = None  # (p, its version, a^p(p)) last made
         self._can_sweep = None  # whether the compiled passes of the sweep run on these pairs
 
     def acceleration(self, p: torch.Tensor) -> torch.Tensor:
-        """``a^p_i`` ``[N, d]`` (0 on boundary rows: boundary particles carry no pressure)."""
-        return self.sums.pressure_acceleration(p * self.inv_rho2)
+        """``a^p_i`` ``[N, d]`` (0 on boundary rows: boundary particles carry no pressure).
+
+        The last ``p`` it was made for is remembered (as is the one of the last sweep): a solve's
+        result is the iterate whose residual the last operator application measured, so the
+        momentum update after the solve costs no pass of its own. The tensor returned is that
+        shared one: do not write into it."""
+        last = self._acc
+        if last is not None and last[0] is p and last[1] == p._version:
+            return last[2]
+        a = self.sums.pressure_acceleration(p * self.inv_rho2)
+        self._acc = (p, p._version, a)
+        return a
 
     def density_rate(self, v: torch.Tensor) -> torch.Tensor:
         """``sum_j m_j (v_i - v_j) . gradW_ij`` ``[N]`` (boundary velocities as given)."""
@@ -83,9 +94,11 @@ class IISPHOperator:
                 flags = flags | (clamp.to(torch.uint8) << 1)
             self._flags = (valid, clamp, flags)
         P = self._next[1] if self._next is not None and self._next[0] is p else p * self.inv_rho2
-        out = self.sums.jacobi_sweep(self.sums.pressure_acceleration(P), p, rhs, inv, self.inv_rho2,
-                                     self._flags[2], batch, self.dt**2, use_max, num_scenes, extrapolate)
+        acc = self.sums.pressure_acceleration(P)  # P' of the sweep before is p' * (1 / rho^2): these bits
+        out = self.sums.jacobi_sweep(acc, p, rhs, inv, self.inv_rho2, self._flags[2], batch, self.dt**2, use_max,
+                                     num_scenes, extrapolate)
         if out is None:
             return None
+        self._acc = (p, p._version, acc)
         self._next = (out[0], out[1])
         return out[0], out[2]
