@@ -110,7 +110,9 @@ def load():
             for name, real in (("tsph_search_f32", ctypes.c_float), ("tsph_search_f64", ctypes.c_double)):
                 fn = getattr(lib, name)
                 fn.restype = i64
-                fn.argtypes = [ctypes.POINTER(Grid), p, p, real, i64, i64, p, p, p, p, p, p]
+                fn.argtypes = [ctypes.POINTER(Grid), p, p, real, i64, i64, p, p, p, p, p, p, p]
+            lib.tsph_free_hits.restype = None
+            lib.tsph_free_hits.argtypes = [p, i64]
             args = {"accel": [p] * 6, "rate": [p] * 6, "diag": [p] * 9, "shift": [p] * 8,
                     "sweep": [p] * 11 + [ctypes.c_double, i64, p, p, p, p, p]}
             for kind, head in args.items():

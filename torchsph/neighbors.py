@@ -331,6 +331,9 @@ def _cell_list_compiled(pos, radius, batch, domain, receivers=None, *, sub: int 
     if not 1 <= sub <= 31:
         raise ValueError(f"sub must lie in 1..31, got {sub}")
     n, d = pos.shape
+    if n >= 2**32:
+        raise ValueError(f"backend 'cell_list_compiled' takes fewer than 2^32 particles, got {n}; use "
+                         "backend='cell_list'")
     nr = n if receivers is None else receivers.numel()
     if nr == 0:
         return _empty(n, d, radius, pos)
@@ -362,20 +365,27 @@ def _cell_list_compiled(pos, radius, batch, domain, receivers=None, *, sub: int 
     blocks = torch.linspace(0, n, min(n, 4 * threads) + 1).round().long().tolist()
     ranges = list(zip(blocks[:-1], blocks[1:]))
 
+    # each block's count pass leaves its hits for the block's fill pass (csrc/cell_search.c)
+    hits = torch.zeros(len(ranges), dtype=torch.long)
+
     def run_all(*out):
         head = (ctypes.byref(g), xs.data_ptr(), length.data_ptr(), r2)
-        return _native.run_calls(search, [(*head, s, e, *out) for s, e in ranges], threads)
+        calls = [(*head, s, e, *out, hits.data_ptr() + 8 * k) for k, (s, e) in enumerate(ranges)]
+        return _native.run_calls(search, calls, threads)
 
     counts = torch.zeros(nr, dtype=torch.long)
-    run_all(counts.data_ptr(), None, None, None, None, None)
-    total = int(counts.sum())
-    offsets = torch.cumsum(counts, 0) - counts
-    i = torch.empty(total, dtype=torch.long)
-    j = torch.empty(total, dtype=torch.long)
-    r_ij = torch.empty((total, d), dtype=pos.dtype)
-    dist = torch.empty(total, dtype=pos.dtype)
-    if total:
-        run_all(None, offsets.data_ptr(), i.data_ptr(), j.data_ptr(), r_ij.data_ptr(), dist.data_ptr())
+    try:
+        if min(run_all(counts.data_ptr(), None, None, None, None, None)) < 0:
+            raise MemoryError("the compiled neighbour search could not allocate its hit lists")
+        total = int(counts.sum())
+        offsets = torch.cumsum(counts, 0) - counts
+        i = torch.empty(total, dtype=torch.long)
+        j = torch.empty(total, dtype=torch.long)
+        r_ij = torch.empty((total, d), dtype=pos.dtype)
+        dist = torch.empty(total, dtype=pos.dtype)
+        run_all(counts.data_ptr(), offsets.data_ptr(), i.data_ptr(), j.data_ptr(), r_ij.data_ptr(), dist.data_ptr())
+    finally:
+        lib.tsph_free_hits(hits.data_ptr(), len(ranges))  # the lists of a fill pass that did not run
     if receivers is not None:
         counts = torch.zeros(n, dtype=torch.long).index_copy_(0, receivers, counts)
     return Neighbors(i, j, r_ij, dist, n, radius)._known(counts)

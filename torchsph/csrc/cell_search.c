@@ -7,21 +7,26 @@
  * own precision and with the same operation order as the pure-torch cell list (compile with
  * -ffp-contract=off), so both backends return the same pairs.
  *
- * Positions come sorted and one array per axis (xs is [d, n]), so the count pass is a
- * branch-free loop over each contiguous run that the compiler vectorises.
+ * Positions come sorted and one array per axis (xs is [d, n]), so the count pass tests each
+ * contiguous run in branch-free chunks that the compiler vectorises, then appends the chunk's
+ * hits to the hit list eight flags at a time.
  *
  * One call handles the receivers at sorted positions [s_begin, s_end). With out_j == NULL it
- * counts each receiver's neighbours into counts[rank]; otherwise it writes them from
- * offsets[rank] on. rank maps a particle to its output slot (-1: not a receiver).
+ * counts each receiver's neighbours into counts[rank] and keeps their sorted positions in a hit
+ * list; the fill call of the same range then writes them from offsets[rank] on, testing only
+ * the hits again. rank maps a particle to its output slot (-1: not a receiver).
  * Each receiver's pairs come in sorted-grid order, so the result does not depend on how the
  * sorted range is split between threads.
  */
 #include <math.h>
 #include <stdint.h>
 #include <stddef.h>
+#include <stdlib.h>
+#include <string.h>
 
 #define MAXD 3
 #define MAXC 64 /* cells per axis a stencil may visit (2 sub + 1, deduplicated) */
+#define CHUNK 256 /* candidates tested per vectorised loop of the count pass */
 
 typedef struct {
     int64_t d, sub, cells_per_scene;
@@ -86,14 +91,77 @@ static int64_t row_spans(int64_t c, int64_t m, int64_t sub, int64_t wrap, int64_
     return k;
 }
 
-/* The candidate loop, specialised on the dimension D and on whether any axis is periodic. */
+/* the positions t0 + k of the hits (hit[k] = 1; hit[len .. len + 7] = 0) appended to list at h:
+ * eight flags at a time, so that the misses cost one test per eight */
+static inline int64_t compact_hits(const uint8_t *hit, int64_t len, int64_t t0, uint32_t *list, int64_t h) {
+    for (int64_t k = 0; k < len; k += 8) {
+        uint64_t w;
+        memcpy(&w, hit + k, 8);
+#if defined(__GNUC__) && defined(__BYTE_ORDER__) && __BYTE_ORDER__ == __ORDER_LITTLE_ENDIAN__
+        while (w) {
+            list[h++] = (uint32_t)(t0 + k + (__builtin_ctzll(w) >> 3));
+            w &= w - 1;
+        }
+#else
+        if (w)
+            for (int64_t b = 0; b < 8; ++b)
+                if (hit[k + b]) list[h++] = (uint32_t)(t0 + k + b);
+#endif
+    }
+    return h;
+}
+
+/* The candidate loop, specialised on the dimension D and on whether any axis is periodic.
+ *
+ * Count pass (out_j == NULL): every candidate of every run is tested, and the sorted position t
+ * of each hit (not the receiver itself) is kept in this call's hit list, a growing buffer; the
+ * list goes into *hits, for the fill pass of the same receivers. Fill pass: the hits of
+ * each receiver come from that list, so only the pairs found are tested again (for the same
+ * r_ij and distance bits) and written out, from offsets[slot] on; the list is freed. Returns
+ * the number of pairs, or -1 where the list cannot be allocated. */
 #define DEFINE_KERNEL(NAME, T, ROUND, SQRT, D, PERIODIC)                                            \
 static int64_t NAME(const grid_t *g, const T *xs, const T *length, T r2, int64_t s_begin,           \
                     int64_t s_end, int64_t *counts, const int64_t *offsets, int64_t *out_i,         \
-                    int64_t *out_j, T *out_r, T *out_dist) {                                        \
+                    int64_t *out_j, T *out_r, T *out_dist, uint32_t **hits) {                       \
     const int64_t sub = g->sub, nslow = D - 1;                                                      \
+    const T *X[D];                                                                                  \
+    for (int a = 0; a < D; ++a) X[a] = xs + a * g->n;                                               \
     int64_t total = 0;                                                                              \
+    if (out_j) { /* fill: the pairs of the count pass's hit list */                                 \
+        const uint32_t *list = *hits;                                                               \
+        int64_t h = 0;                                                                              \
+        for (int64_t s = s_begin; s < s_end; ++s) {                                                 \
+            const int64_t i = g->perm[s];                                                           \
+            const int64_t slot = g->rank ? g->rank[i] : i;                                          \
+            if (slot < 0) continue;                                                                 \
+            T xi[D];                                                                                \
+            for (int a = 0; a < D; ++a) xi[a] = X[a][s];                                            \
+            int64_t w = offsets[slot];                                                              \
+            const int64_t found = counts[slot];                                                     \
+            for (int64_t k = 0; k < found; ++k, ++w) {                                              \
+                const int64_t t = list[h + k];                                                      \
+                T d2 = 0;                                                                           \
+                for (int a = 0; a < D; ++a) {                                                       \
+                    T v = xi[a] - X[a][t];                                                          \
+                    if (PERIODIC && length[a] > 0) v = v - ROUND(v / length[a]) * length[a];        \
+                    out_r[w * D + a] = v;                                                           \
+                    d2 = a == 0 ? v * v : d2 + v * v;                                               \
+                }                                                                                   \
+                out_i[w] = i;                                                                       \
+                out_j[w] = g->perm[t];                                                              \
+                out_dist[w] = SQRT(d2);                                                             \
+            }                                                                                       \
+            h += found;                                                                             \
+            total += found;                                                                         \
+        }                                                                                           \
+        free(*hits);                                                                                \
+        *hits = NULL;                                                                               \
+        return total;                                                                               \
+    }                                                                                               \
     int64_t cells[MAXD - 1][MAXC], ncells[MAXD - 1], lo[3], hi[3];                                  \
+    uint32_t *list = NULL;                                                                          \
+    int64_t cap = 0, h = 0;                                                                         \
+    uint8_t hit[CHUNK + 8];                                                                         \
     for (int64_t s = s_begin; s < s_end; ++s) {                                                     \
         const int64_t i = g->perm[s];                                                               \
         const int64_t slot = g->rank ? g->rank[i] : i;                                              \
@@ -105,9 +173,8 @@ static int64_t NAME(const grid_t *g, const T *xs, const T *length, T r2, int64_t
         const int64_t mrow = g->ncell[D - 1];                                                       \
         const int64_t nspan = row_spans(c[D - 1], mrow, sub, g->wrap[D - 1], lo, hi);               \
         T xi[D];                                                                                    \
-        const T *X[D];                                                                              \
-        for (int a = 0; a < D; ++a) { X[a] = xs + a * g->n; xi[a] = X[a][s]; }                      \
-        int64_t found = 0, w = offsets ? offsets[slot] : 0;                                         \
+        for (int a = 0; a < D; ++a) xi[a] = X[a][s];                                                \
+        const int64_t h0 = h;                                                                       \
         int64_t ncombo = 1;                                                                         \
         for (int64_t a = 0; a < nslow; ++a) ncombo *= ncells[a];                                    \
         for (int64_t combo = 0; combo < ncombo; ++combo) {                                          \
@@ -118,44 +185,36 @@ static int64_t NAME(const grid_t *g, const T *xs, const T *length, T r2, int64_t
             for (int64_t sp = 0; sp < nspan; ++sp) {                                                \
                 int64_t start, end;                                                                 \
                 run_range(g, key + lo[sp], key + hi[sp], &start, &end);                             \
-                if (!out_j) {                                                                       \
-                    /* count: a branch-free loop the compiler vectorises; the receiver itself      \
-                       (distance 0 < radius) is in its own run and is taken off after */           \
-                    int64_t hits = 0;                                                               \
-                    for (int64_t t = start; t < end; ++t) {                                         \
+                if (h + (end - start) > cap) {                                                      \
+                    int64_t grown = 2 * cap > h + (end - start) ? 2 * cap : h + (end - start) + 4096; \
+                    uint32_t *more = (uint32_t *)realloc(list, (size_t)grown * sizeof(uint32_t));   \
+                    if (!more) { free(list); return -1; }                                           \
+                    list = more;                                                                    \
+                    cap = grown;                                                                    \
+                }                                                                                   \
+                /* the test in chunks, a loop the compiler vectorises; then the chunk's hits  \
+                   into the list, one branch-free store per candidate */                        \
+                for (int64_t t0 = start; t0 < end; t0 += CHUNK) {                                   \
+                    const int64_t len = end - t0 < CHUNK ? end - t0 : CHUNK;                        \
+                    for (int64_t k = 0; k < len; ++k) {                                             \
                         T d2 = 0;                                                                   \
                         for (int a = 0; a < D; ++a) {                                               \
-                            T v = xi[a] - X[a][t];                                                  \
+                            T v = xi[a] - X[a][t0 + k];                                             \
                             if (PERIODIC && length[a] > 0) v = v - ROUND(v / length[a]) * length[a]; \
                             d2 = a == 0 ? v * v : d2 + v * v;                                       \
                         }                                                                           \
-                        hits += d2 < r2;                                                            \
+                        hit[k] = d2 < r2;                                                           \
                     }                                                                               \
-                    found += hits - (s >= start && s < end);                                        \
-                    continue;                                                                       \
-                }                                                                                   \
-                for (int64_t t = start; t < end; ++t) {                                             \
-                    T diff[D];                                                                      \
-                    T d2 = 0;                                                                       \
-                    for (int a = 0; a < D; ++a) {                                                   \
-                        T v = xi[a] - X[a][t];                                                      \
-                        if (PERIODIC && length[a] > 0) v = v - ROUND(v / length[a]) * length[a];    \
-                        diff[a] = v;                                                                \
-                        d2 = a == 0 ? v * v : d2 + v * v;                                           \
-                    }                                                                               \
-                    if (!(d2 < r2) || t == s) continue;                                             \
-                    out_i[w] = i;                                                                   \
-                    out_j[w] = g->perm[t];                                                          \
-                    for (int a = 0; a < D; ++a) out_r[w * D + a] = diff[a];                         \
-                    out_dist[w] = SQRT(d2);                                                         \
-                    ++w;                                                                            \
-                    ++found;                                                                        \
+                    if (s >= t0 && s < t0 + len) hit[s - t0] = 0; /* not the receiver itself */     \
+                    for (int64_t k = len; k < len + 8; ++k) hit[k] = 0;                             \
+                    h = compact_hits(hit, len, t0, list, h);                                        \
                 }                                                                                   \
             }                                                                                       \
         }                                                                                           \
-        if (!out_j) counts[slot] = found;                                                           \
-        total += found;                                                                             \
+        counts[slot] = h - h0;                                                                      \
+        total += h - h0;                                                                            \
     }                                                                                               \
+    *hits = list;                                                                                   \
     return total;                                                                                   \
 }
 
@@ -166,15 +225,15 @@ DEFINE_KERNEL(NAME##_3, T, ROUND, SQRT, 3, 0)                                   
 DEFINE_KERNEL(NAME##_3p, T, ROUND, SQRT, 3, 1)                                                      \
 int64_t NAME(const grid_t *g, const T *xs, const T *length, T r2, int64_t s_begin, int64_t s_end,   \
              int64_t *counts, const int64_t *offsets, int64_t *out_i, int64_t *out_j, T *out_r,     \
-             T *out_dist) {                                                                         \
+             T *out_dist, uint32_t **hits) {                                                        \
     int periodic = 0;                                                                               \
     for (int64_t a = 0; a < g->d; ++a) periodic |= length[a] > 0;                                   \
     if (g->d == 2)                                                                                  \
         return (periodic ? NAME##_2p : NAME##_2)(g, xs, length, r2, s_begin, s_end, counts,         \
-                                                 offsets, out_i, out_j, out_r, out_dist);           \
+                                                 offsets, out_i, out_j, out_r, out_dist, hits);     \
     if (g->d == 3)                                                                                  \
         return (periodic ? NAME##_3p : NAME##_3)(g, xs, length, r2, s_begin, s_end, counts,         \
-                                                 offsets, out_i, out_j, out_r, out_dist);           \
+                                                 offsets, out_i, out_j, out_r, out_dist, hits);     \
     return -1;                                                                                      \
 }
 
@@ -189,6 +248,14 @@ void tsph_counting_sort(const int64_t *key, int64_t n, int64_t *next, int64_t *p
         const int64_t s = next[key[i]]++;
         perm[s] = i;
         skey[s] = key[i];
+    }
+}
+
+/* the hit lists of count passes whose fill pass did not run (an error between the two) */
+void tsph_free_hits(uint32_t **hits, int64_t n) {
+    for (int64_t k = 0; k < n; ++k) {
+        free(hits[k]);
+        hits[k] = NULL;
     }
 }
 
