@@ -667,10 +667,9 @@ def test_compiled_diagonal_equals_the_sparse_products():
         torch.testing.assert_close(sums.C, ref_sums.C, rtol=eps, atol=eps * float(ref_sums.C.abs().max()))
 
 
-def test_diagonal_pass_gives_the_rate_pass_bits():
-    """Given the step's v*, the diagonal's pass also makes its density rate, bit for bit the
-    rate pass's (2D and 3D, float32 and float64), and the operator hands it out for that v* only
-    (not for another velocity, nor for v* written in place)."""
+def _compiled_cases():
+    """``(name, dtype, sim)`` after one step, for 2D and 3D in float32 and float64: the cases a
+    compiled loop is held to its torch reference on (skips where no C library builds)."""
     from torchsph import _native
 
     if _native.load() is None:
@@ -679,27 +678,35 @@ def test_diagonal_pass_gives_the_rate_pass_bits():
         for dtype in (torch.float32, torch.float64):
             sim = Simulation(make_scene(name, **kw), dtype=dtype)
             sim.step()
-            nbrs, sums = sim._pairs()
-            st = sim.state
-            g = torch.Generator().manual_seed(3)
-            v = torch.randn(st.pos.shape, generator=g, dtype=dtype)
-            fl = st.fluid.to(dtype)
-            C, g2, rate = sums.gradient_norms(sums.mass * fl, v)
-            assert torch.equal(rate, sums.density_rate(v)), (name, dtype)
-            C0, g20 = sums.gradient_norms(sums.mass * fl)
-            assert torch.equal(C, C0) and torch.equal(g2, g20)
-            op = IISPHOperator(sums, sim._density(sums), st.fluid, 0.004, v=v)
-            passes, rate_pass = [], sums.density_rate
-            sums.density_rate = lambda u: passes.append(u) or rate_pass(u)
-            assert torch.equal(op.density_rate(v), rate) and not passes  # no pass of its own
-            other = v.clone()
-            assert torch.equal(op.density_rate(other), rate) and len(passes) == 1
-            v.mul_(2.0)
-            torch.testing.assert_close(op.density_rate(v), 2 * rate, rtol=1e-5, atol=1e-5 * float(rate.abs().max()))
-            # the sparse products give the same triple (the torch path of the same call)
-            ref = PairSums(nbrs, sums.mass, sums.gradW, compiled=False).gradient_norms(sums.mass * fl, other)
-            eps = 1e-12 if dtype == torch.float64 else 1e-4
-            torch.testing.assert_close(ref[2], rate, rtol=eps, atol=eps * float(rate.abs().max()))
+            yield name, dtype, sim
+
+
+def test_diagonal_pass_gives_the_rate_pass_bits():
+    """Given the step's v*, the diagonal's pass also makes its density rate, bit for bit the
+    rate pass's (2D and 3D, float32 and float64), and the operator hands it out for that v* only
+    (not for another velocity, nor for v* written in place)."""
+    for name, dtype, sim in _compiled_cases():
+        nbrs, sums = sim._pairs()
+        st = sim.state
+        g = torch.Generator().manual_seed(3)
+        v = torch.randn(st.pos.shape, generator=g, dtype=dtype)
+        fl = st.fluid.to(dtype)
+        C, g2, rate = sums.gradient_norms(sums.mass * fl, v)
+        assert torch.equal(rate, sums.density_rate(v)), (name, dtype)
+        C0, g20 = sums.gradient_norms(sums.mass * fl)
+        assert torch.equal(C, C0) and torch.equal(g2, g20)
+        op = IISPHOperator(sums, sim._density(sums), st.fluid, 0.004, v=v)
+        passes, rate_pass = [], sums.density_rate
+        sums.density_rate = lambda u: passes.append(u) or rate_pass(u)
+        assert torch.equal(op.density_rate(v), rate) and not passes  # no pass of its own
+        other = v.clone()
+        assert torch.equal(op.density_rate(other), rate) and len(passes) == 1
+        v.mul_(2.0)
+        torch.testing.assert_close(op.density_rate(v), 2 * rate, rtol=1e-5, atol=1e-5 * float(rate.abs().max()))
+        # the sparse products give the same triple (the torch path of the same call)
+        ref = PairSums(nbrs, sums.mass, sums.gradW, compiled=False).gradient_norms(sums.mass * fl, other)
+        eps = 1e-12 if dtype == torch.float64 else 1e-4
+        torch.testing.assert_close(ref[2], rate, rtol=eps, atol=eps * float(rate.abs().max()))
 
 
 def test_csr_operator_equals_scatter_operator():
@@ -963,26 +970,21 @@ def test_compiled_wall_constraint_gives_the_torch_passes_bits(monkeypatch):
     from torchsph import _native, boundary
     from torchsph.boundary import keep_out_of_walls
 
-    if _native.load() is None:
-        pytest.skip(f"no C library here: {_native.error()}")
-    for name, kw in (("dam_break_2d", dict(spacing=0.05)), ("corner_dam_3d", dict(spacing=0.1, block=0.6))):
-        for dtype in (torch.float32, torch.float64):
-            sim = Simulation(make_scene(name, **kw), dtype=dtype)
-            sim.step()
-            nb, st = sim._neighbors(), sim.state
-            g = torch.Generator().manual_seed(1)
-            pos = st.pos + 0.8 * sim.spacing * torch.randn(st.pos.shape, generator=g, dtype=dtype) * st.fluid.unsqueeze(1)
-            vel = torch.randn(st.pos.shape, generator=g, dtype=dtype)  # walls moving too
-            before = pos.clone(), vel.clone()
-            out = {}
-            for compiled in (False, True):
-                monkeypatch.setattr(boundary, "COMPILED_WALLS", compiled)
-                out[compiled] = keep_out_of_walls(pos, vel, nb, st.boundary, sim.domain, 0.75 * sim.spacing)
-            assert torch.equal(pos, before[0]) and torch.equal(vel, before[1])
-            assert out[True][2] == out[False][2] > 10, (name, dtype)
-            assert torch.equal(out[True][0], out[False][0]) and torch.equal(out[True][1], out[False][1]), (name, dtype)
-            one = keep_out_of_walls(pos, vel, nb, st.boundary, sim.domain, 0.75 * sim.spacing, passes=1)
-            assert not torch.equal(one[0], out[True][0])  # some particle took more than one pass
+    for name, dtype, sim in _compiled_cases():
+        nb, st = sim._neighbors(), sim.state
+        g = torch.Generator().manual_seed(1)
+        pos = st.pos + 0.8 * sim.spacing * torch.randn(st.pos.shape, generator=g, dtype=dtype) * st.fluid.unsqueeze(1)
+        vel = torch.randn(st.pos.shape, generator=g, dtype=dtype)  # walls moving too
+        before = pos.clone(), vel.clone()
+        out = {}
+        for compiled in (False, True):
+            monkeypatch.setattr(boundary, "COMPILED_WALLS", compiled)
+            out[compiled] = keep_out_of_walls(pos, vel, nb, st.boundary, sim.domain, 0.75 * sim.spacing)
+        assert torch.equal(pos, before[0]) and torch.equal(vel, before[1])
+        assert out[True][2] == out[False][2] > 10, (name, dtype)
+        assert torch.equal(out[True][0], out[False][0]) and torch.equal(out[True][1], out[False][1]), (name, dtype)
+        one = keep_out_of_walls(pos, vel, nb, st.boundary, sim.domain, 0.75 * sim.spacing, passes=1)
+        assert not torch.equal(one[0], out[True][0])  # some particle took more than one pass
     # a wall among the receivers: not the compiled loop (it would read a wall row it moves)
     calls = []
     monkeypatch.setattr(_native, "run_split", lambda *a, **k: calls.append(a) or [0])
