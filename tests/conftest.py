@@ -6,6 +6,16 @@ torch.set_num_threads(max(1, torch.get_num_threads()))
 DTYPES = [torch.float32, torch.float64]
 
 
+@pytest.fixture(autouse=True)
+def _split_small_passes(monkeypatch):
+    """The compiled passes split over threads from 50k pairs in the tests (the default,
+    ``torchsph._native.PARALLEL_MIN_PAIRS``, is a speed setting for this machine), so that test
+    scenes of test size run the threaded path their names promise."""
+    from torchsph import _native
+
+    monkeypatch.setattr(_native, "PARALLEL_MIN_PAIRS", 50_000)
+
+
 @pytest.fixture(params=DTYPES, ids=["float32", "float64"])
 def dtype(request):
     return request.param

@@ -305,6 +305,37 @@ def test_pair_sum_difference_and_reduce_equal_their_definitions(dim):
                                    ops.scatter_sum(w.unsqueeze(1) * x[nb.j], nb.i, nb.num_nodes))
 
 
+def test_passes_split_over_threads_from_the_set_size(monkeypatch):
+    """A compiled pass splits over torch's threads from PARALLEL_MIN_PAIRS pairs on, and runs
+    on the calling thread below; the calls' results come back in order either way."""
+    from torchsph import _native
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        monkeypatch.setattr(_native, "PARALLEL_MIN_PAIRS", 1000)
+        assert _native.threads_for(999) == 1 and _native.threads_for(1000) == 3
+        seen = []
+        out = _native.run_split(lambda s, e: seen.append((s, e)) or (s, e), (), 9000)
+        assert out == [(0, 3000), (3000, 6000), (6000, 9000)] and sorted(seen) == out
+        assert _native.run_split(lambda s, e: (s, e), (), 999) == [(0, 999)]
+        assert _native.run_split(lambda s, e: (s, e), (), 999, work=5000) == [(0, 333), (333, 666), (666, 999)]
+        # a call that raises: the error comes back once every other call has ended
+        done = []
+
+        def call(k):
+            if k == 0:
+                raise RuntimeError("call 0 failed")
+            done.append(k)
+            return k
+
+        with pytest.raises(RuntimeError, match="call 0 failed"):
+            _native.run_calls(call, [(k,) for k in range(6)], threads=3)
+        assert sorted(done) == [1, 2, 3, 4, 5]
+    finally:
+        torch.set_num_threads(threads)
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("large", [False, True])  # large: over 50k pairs, the rows split over threads

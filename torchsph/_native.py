@@ -165,15 +165,46 @@ def run_calls(fn, calls, threads: Optional[int] = None) -> list:
     threads = len(calls) if threads is None else threads
     if threads <= 1 or len(calls) <= 1:
         return [fn(*args) for args in calls]
-    return list(pool(threads).map(lambda args: fn(*args), calls))
+    # the calling thread works through the calls too, with threads - 1 helpers taking the next
+    # one from a shared counter: one thread handoff fewer than handing every call to the pool,
+    # which is most of what a split costs at small sizes
+    results = [None] * len(calls)
+    order = iter(range(len(calls)))  # next() on it is atomic under the GIL
+
+    def work():
+        for k in order:
+            results[k] = fn(*calls[k])
+
+    helpers = [pool(threads - 1).submit(work) for _ in range(min(threads, len(calls)) - 1)]
+    try:
+        work()
+    finally:  # the calls read the caller's buffers: none may still run when this returns or raises
+        for h in helpers:
+            h.exception()
+    for h in helpers:
+        h.result()
+    return results
 
 
-def run_split(fn, head, total: int, tail=(), min_size: int = 50_000) -> list:
-    """``fn(*head, start, end, *tail)`` over ``[0, total)`` split into one range per torch
-    thread (a single call below ``min_size``, where a thread handoff costs more than it saves);
-    the calls' results in order."""
+# the least work (pairs) a compiled pass is split between threads for: below it the passes run
+# on the calling thread. On this project's 2-core machine a pass over 110k pairs took half the
+# time on one thread (torch's own worker thread still spins after its last parallel op), 300k
+# pairs took the same on one or two, and 660k pairs 25 % less on two (docs/performance.md)
+PARALLEL_MIN_PAIRS = 250_000
+
+
+def threads_for(work: int) -> int:
+    """Threads for a compiled pass over ``work`` pairs: torch's thread count, or 1 below
+    :data:`PARALLEL_MIN_PAIRS`."""
     import torch
 
-    threads = max(1, torch.get_num_threads()) if total >= min_size else 1
+    return max(1, torch.get_num_threads()) if work >= PARALLEL_MIN_PAIRS else 1
+
+
+def run_split(fn, head, total: int, tail=(), work: Optional[int] = None) -> list:
+    """``fn(*head, start, end, *tail)`` over ``[0, total)`` split into one range per thread of
+    :func:`threads_for` (``work``: the pairs the calls go over, default ``total``); the calls'
+    results in order."""
+    threads = threads_for(total if work is None else work)
     bounds = [total * k // threads for k in range(threads + 1)]
     return run_calls(fn, [(*head, a, b, *tail) for a, b in zip(bounds[:-1], bounds[1:]) if b > a])

@@ -195,7 +195,7 @@ def _keep_out_compiled(pos, vel, nbrs, wall, domain, min_distance: float, passes
     fn = getattr(lib, f"tsph_walls_{real}_{d}")
     head = [t.data_ptr() for t in (ptr, recv, j, flags, rij, dist)] + [float(min_distance), int(passes),
                                                                        pos.data_ptr(), vel.data_ptr()]
-    corrected = _native.run_split(fn, head, recv.numel(), min_size=4096)
+    corrected = _native.run_split(fn, head, recv.numel(), work=j.numel())
     return pos, vel, int(sum(corrected))
 
 

@@ -202,7 +202,7 @@ class PairCSR:
         """Row ranges with about equal numbers of pairs, one per thread (kept for the step)."""
         if self._blocks is None:
             E = self.col.numel()
-            threads = max(1, torch.get_num_threads()) if E >= 50_000 else 1
+            threads = _native.threads_for(E)
             cuts = torch.searchsorted(self.crow.long(), torch.linspace(0, E, threads + 1).round().long())
             cuts[0], cuts[-1] = 0, self.n
             bounds = cuts.tolist()
