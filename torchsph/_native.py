@@ -165,25 +165,13 @@ def run_calls(fn, calls, threads: Optional[int] = None) -> list:
     threads = len(calls) if threads is None else threads
     if threads <= 1 or len(calls) <= 1:
         return [fn(*args) for args in calls]
-    # the calling thread works through the calls too, with threads - 1 helpers taking the next
-    # one from a shared counter: one thread handoff fewer than handing every call to the pool,
-    # which is most of what a split costs at small sizes
-    results = [None] * len(calls)
-    order = iter(range(len(calls)))  # next() on it is atomic under the GIL
-
-    def work():
-        for k in order:
-            results[k] = fn(*calls[k])
-
-    helpers = [pool(threads - 1).submit(work) for _ in range(min(threads, len(calls)) - 1)]
-    try:
-        work()
-    finally:  # the calls read the caller's buffers: none may still run when this returns or raises
-        for h in helpers:
-            h.exception()
-    for h in helpers:
-        h.result()
-    return results
+    futures = [pool(threads).submit(fn, *args) for args in calls]
+    # the calls read the caller's buffers: none may still run when this returns or raises (the
+    # calling thread waits rather than taking a call itself: that measured slower here, with
+    # torch's worker thread spinning beside it)
+    for f in futures:
+        f.exception()
+    return [f.result() for f in futures]
 
 
 # the least work (pairs) a compiled pass is split between threads for: below it the passes run
