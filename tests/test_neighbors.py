@@ -380,3 +380,28 @@ def test_counts_are_computed_once_per_pair_list():
     assert torch.equal(c, torch.bincount(nb.i, minlength=nb.num_nodes)) and nb.counts() is c
     nb.i = nb.i[: len(nb) // 2]  # a new receiver tensor: counted anew
     assert torch.equal(nb.counts(), torch.bincount(nb.i, minlength=nb.num_nodes)) and int(nb.counts().sum()) == len(nb)
+
+
+def test_compiled_search_without_pairs_frees_its_hit_lists():
+    """A search that finds no pair (every particle alone) gives no pairs, skips the fill pass,
+    and frees the count pass's hit lists: thousands of such searches do not grow the process
+    (a leak of one list a call grew it by about 16 kB a call)."""
+    from torchsph import _native
+
+    if _native.load() is None:
+        pytest.skip(f"no C library here: {_native.error()}")
+    if not os.path.exists("/proc/self/statm"):
+        pytest.skip("needs /proc/self/statm (Linux) to read the resident memory")
+
+    def resident_kb():
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") // 1024
+
+    pos = torch.tensor([[0.0, 0.0], [5.0, 5.0], [9.0, 1.0], [3.0, 8.0]], dtype=torch.float64)
+    for _ in range(50):
+        nb = find_neighbors(pos, 0.1, backend="cell_list_compiled")
+    before = resident_kb()
+    for _ in range(3000):
+        nb = find_neighbors(pos, 0.1, backend="cell_list_compiled")
+    assert len(nb) == 0 and nb.counts().sum() == 0
+    assert resident_kb() - before < 8_000

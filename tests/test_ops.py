@@ -1,3 +1,5 @@
+import time
+
 import pytest
 import torch
 from conftest import jittered_lattice
@@ -326,6 +328,7 @@ def test_passes_split_over_threads_from_the_set_size(monkeypatch):
         def call(k):
             if k == 0:
                 raise RuntimeError("call 0 failed")
+            time.sleep(0.05)  # still running when call 0 has failed
             done.append(k)
             return k
 

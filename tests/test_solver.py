@@ -691,6 +691,7 @@ def test_diagonal_pass_gives_the_rate_pass_bits():
         g = torch.Generator().manual_seed(3)
         v = torch.randn(st.pos.shape, generator=g, dtype=dtype)
         fl = st.fluid.to(dtype)
+        assert sums.csr.compiled_diag(sums.gradW, sums.mass, sums.mass * fl, v)[2] is not None  # the loop runs
         C, g2, rate = sums.gradient_norms(sums.mass * fl, v)
         assert torch.equal(rate, sums.density_rate(v)), (name, dtype)
         C0, g20 = sums.gradient_norms(sums.mass * fl)
@@ -703,6 +704,11 @@ def test_diagonal_pass_gives_the_rate_pass_bits():
         assert torch.equal(op.density_rate(other), rate) and len(passes) == 1
         v.mul_(2.0)
         torch.testing.assert_close(op.density_rate(v), 2 * rate, rtol=1e-5, atol=1e-5 * float(rate.abs().max()))
+        with torch.inference_mode():  # no version to check: nothing remembered, nothing fails
+            w = v.clone()
+            op_inf = IISPHOperator(sums, sim._density(sums), st.fluid, 0.004, v=w)
+            assert torch.equal(op_inf.density_rate(w), rate_pass(w))
+            assert torch.equal(op_inf.acceleration(w[:, 0]), op_inf.acceleration(w[:, 0].clone()))
         # the sparse products give the same triple (the torch path of the same call)
         ref = PairSums(nbrs, sums.mass, sums.gradW, compiled=False).gradient_norms(sums.mass * fl, other)
         eps = 1e-12 if dtype == torch.float64 else 1e-4
@@ -980,11 +986,24 @@ def test_compiled_wall_constraint_gives_the_torch_passes_bits(monkeypatch):
         for compiled in (False, True):
             monkeypatch.setattr(boundary, "COMPILED_WALLS", compiled)
             out[compiled] = keep_out_of_walls(pos, vel, nb, st.boundary, sim.domain, 0.75 * sim.spacing)
+        assert boundary._keep_out_compiled(pos, vel, nb, st.boundary, sim.domain, 0.75 * sim.spacing, 4) is not None
         assert torch.equal(pos, before[0]) and torch.equal(vel, before[1])
         assert out[True][2] == out[False][2] > 10, (name, dtype)
         assert torch.equal(out[True][0], out[False][0]) and torch.equal(out[True][1], out[False][1]), (name, dtype)
         one = keep_out_of_walls(pos, vel, nb, st.boundary, sim.domain, 0.75 * sim.spacing, passes=1)
         assert not torch.equal(one[0], out[True][0])  # some particle took more than one pass
+        # a NaN wall velocity and the signed zeros of a fluid at rest come out as torch makes them
+        for wall_vel in (0.0, float("nan")):
+            v2 = torch.zeros_like(vel)
+            v2[st.boundary] = wall_vel
+            res = {}
+            for compiled in (False, True):
+                monkeypatch.setattr(boundary, "COMPILED_WALLS", compiled)
+                res[compiled] = keep_out_of_walls(pos, v2, nb, st.boundary, sim.domain, 0.75 * sim.spacing)[1]
+            a, b = res[True], res[False]
+            assert torch.equal(a.isnan(), b.isnan()) and (wall_vel == 0 or bool(a.isnan().any()))
+            assert torch.equal(a.nan_to_num().signbit(), b.nan_to_num().signbit()), (name, dtype, wall_vel)
+            assert torch.equal(a.nan_to_num(), b.nan_to_num())
     # a wall among the receivers: not the compiled loop (it would read a wall row it moves)
     calls = []
     monkeypatch.setattr(_native, "run_split", lambda *a, **k: calls.append(a) or [0])

@@ -23,7 +23,8 @@ import tempfile
 import threading
 from typing import Optional
 
-_SOURCES = [os.path.join(os.path.dirname(__file__), "csrc", name) for name in ("cell_search.c", "pair_sums.c", "kernels.c", "walls.c")]
+_SOURCES = [os.path.join(os.path.dirname(__file__), "csrc", name)
+            for name in ("cell_search.c", "pair_sums.c", "kernels.c", "walls.c")]
 _FLAGS = ["-O3", "-fPIC", "-shared", "-std=c99", "-ffp-contract=off", "-fno-math-errno"]
 
 _lock = threading.Lock()

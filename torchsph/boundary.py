@@ -174,6 +174,7 @@ def _keep_out_compiled(pos, vel, nbrs, wall, domain, min_distance: float, passes
     no loop for, an autograd graph to keep, a wall particle among the receivers, no C library."""
     n, d = pos.shape
     if (pos.device.type != "cpu" or d not in (2, 3) or pos.dtype not in (torch.float32, torch.float64)
+            or wall.dtype != torch.bool or nbrs.j.dtype != torch.long
             or not (pos.dtype == vel.dtype == nbrs.r_ij.dtype == nbrs.distance.dtype)
             or (domain is not None and domain.any_periodic) or pos.requires_grad or vel.requires_grad
             or nbrs.r_ij.requires_grad or not nbrs.sorted_by_receiver()):

@@ -383,7 +383,9 @@ def _cell_list_compiled(pos, radius, batch, domain, receivers=None, *, sub: int 
         j = torch.empty(total, dtype=torch.long)
         r_ij = torch.empty((total, d), dtype=pos.dtype)
         dist = torch.empty(total, dtype=pos.dtype)
-        run_all(counts.data_ptr(), offsets.data_ptr(), i.data_ptr(), j.data_ptr(), r_ij.data_ptr(), dist.data_ptr())
+        if total:
+            run_all(counts.data_ptr(), offsets.data_ptr(), i.data_ptr(), j.data_ptr(), r_ij.data_ptr(),
+                    dist.data_ptr())
     finally:
         lib.tsph_free_hits(hits.data_ptr(), len(ranges))  # the lists of a fill pass that did not run
     if receivers is not None:

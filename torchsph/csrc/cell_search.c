@@ -11,7 +11,7 @@
  * contiguous run in branch-free chunks that the compiler vectorises, then appends the chunk's
  * hits to the hit list eight flags at a time.
  *
- * One call handles the receivers at sorted positions [s_begin, s_end). With out_j == NULL it
+ * One call handles the receivers at sorted positions [s_begin, s_end). With offsets == NULL it
  * counts each receiver's neighbours into counts[rank] and keeps their sorted positions in a hit
  * list; the fill call of the same range then writes them from offsets[rank] on, testing only
  * the hits again. rank maps a particle to its output slot (-1: not a receiver).
@@ -113,7 +113,7 @@ static inline int64_t compact_hits(const uint8_t *hit, int64_t len, int64_t t0, 
 
 /* The candidate loop, specialised on the dimension D and on whether any axis is periodic.
  *
- * Count pass (out_j == NULL): every candidate of every run is tested, and the sorted position t
+ * Count pass (offsets == NULL): every candidate of every run is tested, and the sorted position t
  * of each hit (not the receiver itself) is kept in this call's hit list, a growing buffer; the
  * list goes into *hits, for the fill pass of the same receivers. Fill pass: the hits of
  * each receiver come from that list, so only the pairs found are tested again (for the same
@@ -127,7 +127,7 @@ static int64_t NAME(const grid_t *g, const T *xs, const T *length, T r2, int64_t
     const T *X[D];                                                                                  \
     for (int a = 0; a < D; ++a) X[a] = xs + a * g->n;                                               \
     int64_t total = 0;                                                                              \
-    if (out_j) { /* fill: the pairs of the count pass's hit list */                                 \
+    if (offsets) { /* fill: the pairs of the count pass's hit list */                               \
         const uint32_t *list = *hits;                                                               \
         int64_t h = 0;                                                                              \
         for (int64_t s = s_begin; s < s_end; ++s) {                                                 \

@@ -36,7 +36,7 @@
                 for (int64_t e = ptr[r]; e < ptr[r + 1]; ++e) {                                    \
                     const int64_t b = j[e];                                                        \
                     if (!wall[b]) continue;                                                        \
-                    const REAL de = dist[e] > floor_ ? dist[e] : floor_;                           \
+                    const REAL de = dist[e] < floor_ ? floor_ : dist[e]; /* NaN stays, as in torch */ \
                     REAL u[3], dot = 0;                                                            \
                     for (int a = 0; a < d; ++a) {                                                  \
                         u[a] = rij[e * d + a] / de;                                                \
@@ -57,7 +57,8 @@
                     const REAL dv = (vi[a] - vel[best * d + a]) * ub[a];                           \
                     rel = a == 0 ? dv : rel + dv;                                                  \
                 }                                                                                  \
-                const REAL k = -(rel < 0 ? rel : (REAL)0);                                         \
+                /* -min(rel, 0) as torch's -clamp(max=0) makes it: NaN stays, -0 gives +0 */        \
+                const REAL k = -(rel > 0 ? (REAL)0 : rel);                                         \
                 for (int a = 0; a < d; ++a) vi[a] = vi[a] + k * ub[a];                             \
                 moved = 1;                                                                         \
             }                                                                                      \

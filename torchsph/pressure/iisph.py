@@ -23,6 +23,15 @@ import torch
 from ..pairs import PairSums
 
 
+def _stamp(t: torch.Tensor):
+    """What a remembered result of ``t`` is valid for: its version (a write into it changes
+    that) and the grad mode it was made in; None for an inference tensor, which has no version
+    to check (nothing is remembered for it)."""
+    if t.is_inference():
+        return None
+    return t._version, torch.is_grad_enabled()
+
+
 class IISPHOperator:
     """``A p`` and its diagonal ``a_ii`` on the pairs of ``sums`` (receivers: fluid particles).
 
@@ -45,11 +54,11 @@ class IISPHOperator:
         mass = sums.mass
         # g2_i = sum_{j fluid} m_j |gradW_ij|^2; with v, its density rate from the same pass
         C, g2, *rate = sums.gradient_norms(mass * fl, v)
-        self._rate = (v, v._version, rate[0]) if v is not None else None
+        self._rate = (v, _stamp(v), rate[0]) if v is not None else None
         self.diag = -(self.dt**2) * self.inv_rho2 * ((C * C).sum(1) + mass * g2)
         self._flags = None  # (valid, clamp, flags) of the solve sweeping now
         self._next = None  # (p', P' = p' / rho^2) of the last sweep
-        self._acc = None  # (p, its version, a^p(p)) last made
+        self._acc = None  # (p, its _stamp, a^p(p)) last made
         self._can_sweep = None  # whether the compiled passes of the sweep run on these pairs
 
     def acceleration(self, p: torch.Tensor) -> torch.Tensor:
@@ -60,16 +69,17 @@ class IISPHOperator:
         momentum update after the solve costs no pass of its own. The tensor returned is that
         shared one: do not write into it."""
         last = self._acc
-        if last is not None and last[0] is p and last[1] == p._version:
+        if last is not None and last[0] is p and last[1] is not None and last[1] == _stamp(p):
             return last[2]
         a = self.sums.pressure_acceleration(p * self.inv_rho2)
-        self._acc = (p, p._version, a)
+        self._acc = (p, _stamp(p), a)
         return a
 
     def density_rate(self, v: torch.Tensor) -> torch.Tensor:
         """``sum_j m_j (v_i - v_j) . gradW_ij`` ``[N]`` (boundary velocities as given)."""
-        if self._rate is not None and self._rate[0] is v and self._rate[1] == v._version:  # v* as given
-            return self._rate[2]
+        cached = self._rate
+        if cached is not None and cached[0] is v and cached[1] is not None and cached[1] == _stamp(v):
+            return cached[2]  # the v given at construction, as it was
         return self.sums.density_rate(v)
 
     def apply(self, p: torch.Tensor) -> torch.Tensor:
@@ -99,6 +109,6 @@ class IISPHOperator:
                                      num_scenes, extrapolate)
         if out is None:
             return None
-        self._acc = (p, p._version, acc)
+        self._acc = (p, _stamp(p), acc)
         self._next = (out[0], out[1])
         return out[0], out[2]
