@@ -129,8 +129,6 @@ def load():
                     fn = getattr(lib, f"tsph_kernel_{real}_{d}")
                     fn.restype = None
                     fn.argtypes = [p, p, i64, ctypes.c_double, ctypes.c_double, p, p, i64, i64]
-            for real in ("f32", "f64"):
-                for d in (2, 3):
                     fn = getattr(lib, f"tsph_walls_{real}_{d}")
                     fn.restype = i64
                     fn.argtypes = [p] * 6 + [ctypes.c_double, i64, p, p, i64, i64]

@@ -38,8 +38,6 @@ def wall_pseudo_masses(wall_pos: torch.Tensor, kernel: Kernel, rho0: float, doma
 def leaving(state, lower: torch.Tensor, upper: torch.Tensor, periodic: Sequence[bool]) -> torch.Tensor:
     """``[N]`` bool: fluid particles outside their scene's box (``lower``, ``upper``: ``[B, d]``)
     on a non-periodic axis."""
-    if lower.shape[0] == 1:  # one scene: its box broadcast, no gather
-        return outside_box(state.pos, lower[0], upper[0], periodic) & state.fluid
     b = state.batch
     return outside_box(state.pos, lower.index_select(0, b), upper.index_select(0, b), periodic) & state.fluid
 

@@ -149,7 +149,8 @@ class PairCSR:
         if v is not None:
             v, rate = v.contiguous(), torch.empty(self.n, dtype=grad.dtype)
         ptrs = [t.data_ptr() for t in (self.crow, self.col, grad, mass, weight)]
-        ptrs += [None if v is None else v.data_ptr(), C.data_ptr(), g2.data_ptr(), None if rate is None else rate.data_ptr()]
+        ptrs += [None if v is None else v.data_ptr(), C.data_ptr(), g2.data_ptr(),
+                 None if rate is None else rate.data_ptr()]
         self._run(fn, ptrs)
         return C, g2, rate
 

@@ -193,7 +193,7 @@ static int64_t NAME(const grid_t *g, const T *xs, const T *length, T r2, int64_t
                     cap = grown;                                                                    \
                 }                                                                                   \
                 /* the test in chunks, a loop the compiler vectorises; then the chunk's hits  \
-                   into the list, one branch-free store per candidate */                        \
+                   appended to the list, eight flags at a time (compact_hits) */                \
                 for (int64_t t0 = start; t0 < end; t0 += CHUNK) {                                   \
                     const int64_t len = end - t0 < CHUNK ? end - t0 : CHUNK;                        \
                     for (int64_t k = 0; k < len; ++k) {                                             \

@@ -32,6 +32,19 @@ def _stamp(t: torch.Tensor):
     return t._version, torch.is_grad_enabled()
 
 
+def _remember(t: torch.Tensor, value: torch.Tensor):
+    """An entry for :func:`_recall`: ``value`` made from ``t`` as it is now."""
+    return t, _stamp(t), value
+
+
+def _recall(entry, t: torch.Tensor):
+    """The value of ``entry`` if it was made from this very ``t``, unchanged, in this grad mode;
+    else None."""
+    if entry is None or entry[0] is not t or entry[1] is None or entry[1] != _stamp(t):
+        return None
+    return entry[2]
+
+
 class IISPHOperator:
     """``A p`` and its diagonal ``a_ii`` on the pairs of ``sums`` (receivers: fluid particles).
 
@@ -54,11 +67,11 @@ class IISPHOperator:
         mass = sums.mass
         # g2_i = sum_{j fluid} m_j |gradW_ij|^2; with v, its density rate from the same pass
         C, g2, *rate = sums.gradient_norms(mass * fl, v)
-        self._rate = (v, _stamp(v), rate[0]) if v is not None else None
+        self._rate = _remember(v, rate[0]) if v is not None else None
         self.diag = -(self.dt**2) * self.inv_rho2 * ((C * C).sum(1) + mass * g2)
         self._flags = None  # (valid, clamp, flags) of the solve sweeping now
         self._next = None  # (p', P' = p' / rho^2) of the last sweep
-        self._acc = None  # (p, its _stamp, a^p(p)) last made
+        self._acc = None  # _remember(p, a^p(p)) of the last p
         self._can_sweep = None  # whether the compiled passes of the sweep run on these pairs
 
     def acceleration(self, p: torch.Tensor) -> torch.Tensor:
@@ -68,19 +81,16 @@ class IISPHOperator:
         result is the iterate whose residual the last operator application measured, so the
         momentum update after the solve costs no pass of its own. The tensor returned is that
         shared one: do not write into it."""
-        last = self._acc
-        if last is not None and last[0] is p and last[1] is not None and last[1] == _stamp(p):
-            return last[2]
-        a = self.sums.pressure_acceleration(p * self.inv_rho2)
-        self._acc = (p, _stamp(p), a)
+        a = _recall(self._acc, p)
+        if a is None:
+            a = self.sums.pressure_acceleration(p * self.inv_rho2)
+            self._acc = _remember(p, a)
         return a
 
     def density_rate(self, v: torch.Tensor) -> torch.Tensor:
         """``sum_j m_j (v_i - v_j) . gradW_ij`` ``[N]`` (boundary velocities as given)."""
-        cached = self._rate
-        if cached is not None and cached[0] is v and cached[1] is not None and cached[1] == _stamp(v):
-            return cached[2]  # the v given at construction, as it was
-        return self.sums.density_rate(v)
+        rate = _recall(self._rate, v)  # the v given at construction, as it was
+        return rate if rate is not None else self.sums.density_rate(v)
 
     def apply(self, p: torch.Tensor) -> torch.Tensor:
         """``A p``: the density change in one step caused by the pressure accelerations of ``p``."""
@@ -109,6 +119,6 @@ class IISPHOperator:
                                      num_scenes, extrapolate)
         if out is None:
             return None
-        self._acc = (p, _stamp(p), acc)
+        self._acc = _remember(p, acc)
         self._next = (out[0], out[1])
         return out[0], out[2]
