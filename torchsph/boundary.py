@@ -18,7 +18,7 @@ from .ops import boundary_volume
 
 EXIT_POLICIES = ("error", "remove")
 # the wall constraint's compiled loop (csrc/walls.c) where it runs; off: the torch passes of
-# keep_out_of_walls, the reference (the golden runs pin it off)
+# keep_out_of_walls, the reference (the golden runs' pinned set-up runs it)
 COMPILED_WALLS = True
 
 
