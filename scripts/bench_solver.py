@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Solver benchmark: torchsph DI, VD and VD+PS beside SPlisHSPlasH IISPH on one scene.
+"""Solver benchmark: torchsph DI, VD and VD+PS beside SPlisHSPlasH IISPH and DFSPH on one scene.
 
 The scene is the SPlisHSPlasH runner's corner breaking dam (../shared/anchors/splishsplash/):
 a 1.2 m cube of water (27k particles at spacing 0.04), a closed 3 m box with one-layer walls,
@@ -34,13 +34,17 @@ from torchsph import Simulation, _native, make_scene, pairs  # noqa: E402
 ANCHOR = os.path.join(HERE, "..", "..", "shared", "anchors", "splishsplash", "run_anchor.py")
 
 
-def run_torchsph(source, dt, args, tol_di=None, accel="jacobi", sums="compiled"):
+def run_torchsph(source, dt, args, tol_di=None, accel="default", sums="compiled"):
     """One configuration; ``sums``: the IISPH operator's pair sums as the compiled passes
     (where they run) or the sparse products (``torchsph.pairs.COMPILED_SUMS``)."""
     pairs.COMPILED_SUMS = sums == "compiled"
     compiled = pairs.COMPILED_SUMS and _native.load() is not None
     scene = make_scene("corner_dam_3d", block=args.block, spacing=args.spacing, wall_gap=1.1)
-    solver = {"min_iter": args.min_iter, "accel": accel}
+    # accel: the iterative method of every solve, "jacobi" or "chebyshev" (relaxed Jacobi, plain
+    # or accelerated) or "cg" (conjugate gradients, pressure/cg.py); "default": the package's
+    solver = {"min_iter": args.min_iter}
+    if accel != "default":
+        solver.update(accel="jacobi" if accel == "cg" else accel, solver="cg" if accel == "cg" else "jacobi")
     if tol_di is not None:
         solver["tol_di"] = tol_di
     sim = Simulation(scene, source=source, dt=dt, dtype=getattr(torch, args.dtype), solver=solver)
@@ -57,7 +61,7 @@ def run_torchsph(source, dt, args, tol_di=None, accel="jacobi", sums="compiled")
     pairs.COMPILED_SUMS = True
     return dict(
         code="torchsph", method=(source if tol_di is None else f"{source} (tol_di={tol_di:g})")
-        + ("" if accel == "jacobi" else f" ({accel})") + ("" if compiled else " (sparse sums)"), dt=dt, fluid=scene.num_fluid, boundary=scene.num_boundary,
+        + ("" if accel == "default" else f" ({accel})") + ("" if compiled else " (sparse sums)"), dt=dt, fluid=scene.num_fluid, boundary=scene.num_boundary,
         ms_per_step=statistics.median(r.ms["total"] for r in rows),
         ms_neighbors=statistics.median(r.ms["neighbors"] for r in rows),
         ms_kernel=statistics.median(r.ms["kernel"] for r in rows),
@@ -123,14 +127,16 @@ def median_of_rounds(rounds):
     return out
 
 
-def run_anchor(dt, args):
+def run_anchor(dt, args, method="IISPH"):
+    """SPlisHSPlasH's ``method`` (IISPH, or DFSPH: a divergence solve and a density solve) on the
+    same scene and steps, or None where no anchor Python is set."""
     py = args.anchor_python or os.environ.get("TORCHSPH_ANCHOR_PYTHON")
     if not py or not os.path.exists(ANCHOR):
         return None
     if not os.path.exists(py):
         print(f"SPlisHSPlasH not run: no Python at {py}", file=sys.stderr)
         return None
-    cmd = [py, ANCHOR, "--method", "IISPH", "--radius", str(args.spacing / 2), "--water", *[str(args.block)] * 3,
+    cmd = [py, ANCHOR, "--method", method, "--radius", str(args.spacing / 2), "--water", *[str(args.block)] * 3,
            "--dt", str(dt), "--steps", str(args.warmup + args.steps), "--min-iter", str(args.min_iter), "--quiet"]
     env = dict(os.environ, OMP_NUM_THREADS=str(torch.get_num_threads()))
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=args.timeout)
@@ -138,11 +144,18 @@ def run_anchor(dt, args):
         print(f"SPlisHSPlasH run failed: {out.stderr[-500:]}", file=sys.stderr)
         return None
     d = json.loads(out.stdout.strip().splitlines()[-1])
+    by_solve = {"DI": d["pressure_iters_mean"]}
+    pressure_ms = d["ms_per_step_pressure_solve"]
+    if method == "DFSPH":
+        by_solve = {"div": d["divergence_iters_mean"], "DI": d["pressure_iters_mean"]}
+        pressure_ms += d["ms_per_step_divergence_solve"]
+    iterations = sum(by_solve.values())
     return dict(
-        code="SPlisHSPlasH", method="IISPH (DI)", dt=dt, fluid=d["fluid_particles"], boundary=d["boundary_particles"],
-        ms_per_step=d["ms_per_step"], ms_neighbors=d["ms_per_step_nsearch"], ms_pressure=d["ms_per_step_pressure_solve"],
-        ms_per_iteration=d["ms_per_pressure_iteration"], iterations=d["pressure_iters_mean"],
-        iterations_by_solve={"DI": d["pressure_iters_mean"]}, density_error=d["avg_density_err_mean"],
+        code="SPlisHSPlasH", method="IISPH (DI)" if method == "IISPH" else "DFSPH (div + DI)", dt=dt,
+        fluid=d["fluid_particles"], boundary=d["boundary_particles"], ms_per_step=d["ms_per_step"],
+        ms_neighbors=d["ms_per_step_nsearch"], ms_pressure=pressure_ms,
+        ms_per_iteration=pressure_ms / max(iterations, 1e-9), iterations=iterations,
+        iterations_by_solve=by_solve, density_error=d["avg_density_err_mean"],
     )
 
 
@@ -160,8 +173,10 @@ def main(argv=None):
     ap.add_argument("--di-tols", default="0.0025",
                     help="extra DI runs at these tol_di (comma-separated; empty: none), to compare with "
                          "SPlisHSPlasH at an equal measured density error (it stops on a signed mean error)")
-    ap.add_argument("--accels", default="jacobi",
-                    help="solver iterations to compare, comma-separated: jacobi (the paper's), chebyshev")
+    ap.add_argument("--accels", default="default,jacobi",
+                    help="solver iterations to compare, comma-separated: default (the package's), jacobi "
+                         "(relaxed Jacobi for every solve, the paper's), chebyshev (accelerated), cg (conjugate "
+                         "gradients for every solve)")
     ap.add_argument("--sums", default="compiled",
                     help="the operator's pair sums to compare, comma-separated: compiled (csrc/pair_sums.c, "
                          "the default where it builds), sparse (the sparse products)")
@@ -179,9 +194,10 @@ def main(argv=None):
 
     for accel in args.accels.split(","):
         try:
-            SolverConfig(accel=accel)
+            if accel not in ("cg", "default"):
+                SolverConfig(accel=accel)
         except ValueError as exc:
-            ap.error(f"--accels: {exc}")
+            ap.error(f"--accels: {exc} (or 'cg', 'default')")
     bad = sorted(set(args.sums.split(",")) - {"compiled", "sparse"})
     if bad:
         ap.error(f"--sums: unknown {', '.join(map(repr, bad))}; valid: compiled, sparse")
@@ -201,9 +217,10 @@ def main(argv=None):
             if "DI" in args.sources.split(","):
                 for tol in [float(x) for x in args.di_tols.split(",") if x.strip()]:
                     results.append(run_torchsph("DI", dt, args, tol_di=tol))
-            anchor = run_anchor(dt, args)
-            if anchor:
-                results.append(anchor)
+            for method in ("IISPH", "DFSPH"):
+                anchor = run_anchor(dt, args, method)
+                if anchor:
+                    results.append(anchor)
         rounds.append(results)
     results = median_of_rounds(rounds)
     print(f"\nCorner breaking dam, spacing {args.spacing}, {results[0]['fluid']} fluid + {results[0]['boundary']} wall "
@@ -216,7 +233,7 @@ def main(argv=None):
           "search vs CompactNSearch |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in results:
-        ref = next((a for a in results if a["code"] == "SPlisHSPlasH" and a["dt"] == r["dt"]), None)
+        ref = next((a for a in results if a["method"] == "IISPH (DI)" and a["dt"] == r["dt"]), None)
         rs = f"{r['ms_per_step'] / ref['ms_per_step']:.2f}" if ref else "-"
         ri = f"{r['ms_per_iteration'] / ref['ms_per_iteration']:.2f}" if ref else "-"
         rn = f"{r['ms_neighbors'] / ref['ms_neighbors']:.2f}" if ref else "-"

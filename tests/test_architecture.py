@@ -20,7 +20,7 @@ LAYERS = [
     {"_checks", "_registry", "_moved", "_native", "_version", "domain", "kernels", "state"},
     {"neighbors"},
     {"pairs", "ops"},
-    {"context", "observers", "diagnostics", "boundary", "buffers", "forces", "pressure", "io.files", "io.render", "io.vtk",
+    {"context", "observers", "diagnostics", "boundary", "boundary_models", "buffers", "forces", "pressure", "io.files", "io.render", "io.vtk",
      "io.progress"},
     {"scenes", "io.writers", "io.movie"},
     {"simulation", "io.tensorboard"},

@@ -43,16 +43,17 @@ def test_bench_solver_tiny(tmp_path):
                      "--json", str(path), "--anchor-python", "/nonexistent", "--repeat", "2")
     assert "| dt (ms) | code |" in out.stdout
     data = json.loads(path.read_text())
-    assert {r["method"] for r in data["results"]} == {"DI", "VD", "VD+PS", "DI (tol_di=0.0025)"}
+    assert {r["method"] for r in data["results"]} == {"DI", "VD", "VD+PS", "DI (jacobi)", "VD (jacobi)", "VD+PS (jacobi)",
+                                                      "DI (tol_di=0.0025)"}
     assert all(r["iterations"] >= 2 for r in data["results"])
     assert data["bandwidth_gb_s"] > 0 and all(r["iteration_gb_s"] > 0 for r in data["results"])
     # k updates apply the operator k + 1 times: the two rates stand in the ratio of applications
     # to updates, (iterations + solves) / iterations per step
-    for r in (r for r in data["results"] if r["code"] == "torchsph"):
+    for r in (r for r in data["results"] if r["code"] == "torchsph" and r["method"].endswith("(jacobi)")):
         solves = len(r["iterations_by_solve"])
         assert r["sweep_gb_s"] / r["iteration_gb_s"] == pytest.approx((r["iterations"] + solves) / r["iterations"],
                                                                        rel=1e-9)
-        assert r["ms_kernel"] > 0
+    assert all(r["ms_kernel"] > 0 for r in data["results"])
     assert "search vs CompactNSearch" in out.stdout
     assert all(r["rounds"] == 2 for r in data["results"]) and "medians of 2 interleaved rounds" in out.stdout
     assert "% of" in out.stdout

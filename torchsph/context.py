@@ -37,6 +37,7 @@ class StepContext:
     clamp: Optional[torch.Tensor] = None  # [N] bool: rows with p >= 0 (free surface); None: none
     mean_free: Optional[torch.Tensor] = None  # [B] bool: fully periodic scenes (mean-free source)
     step: int = 0  # steps completed before this one
+    walls: Optional[object] = None  # the boundary model (torchsph.boundary_models); None: p_b = 0
 
     @property
     def fluid(self) -> torch.Tensor:

@@ -39,6 +39,10 @@ class StepInfo:
     spacing: float = 0.0  # particle spacing h, for the CFL number vmax dt / h
     retries: int = 0  # times the step was rolled back and retried at half the step (Simulation.step)
     wall_corrections: int = 0  # fluid particles the wall constraint kept out of a wall (whole batch)
+    # under-density where it can be judged (density_stats): the mean of max(1 - rho/rho0, 0) over
+    # the fluid particles with a full neighbourhood, and the volume counting their expansion
+    density_deficit_avg: List[float] = field(default_factory=list)
+    volume_ratio_full: List[float] = field(default_factory=list)
 
     def scene(self, k: int = 0) -> dict:
         """The numbers of scene ``k`` as a flat JSON-ready dict (``stats.jsonl`` lines)."""
@@ -46,8 +50,8 @@ class StepInfo:
         out["iterations"] = {name: v[k] for name, v in self.iterations.items()}
         out["residual"] = {name: v[k] for name, v in self.residual.items()}
         out["converged"] = {name: v[k] for name, v in self.converged.items()}
-        for name in ("density_error_avg", "density_max", "volume_ratio", "ekin", "vmax", "num_fluid",
-                     "neighbors_mean", "neighbors_max"):
+        for name in ("density_error_avg", "density_max", "volume_ratio", "density_deficit_avg", "volume_ratio_full",
+                     "ekin", "vmax", "num_fluid", "neighbors_mean", "neighbors_max"):
             out[name] = getattr(self, name)[k]
         out["cfl"] = self.vmax[k] * self.dt / self.spacing if self.spacing else None
         out["retries"] = self.retries
@@ -58,8 +62,25 @@ class StepInfo:
         return out
 
 
-def density_stats(state, rho, rho0: float, initial_volume, num_scenes: int):
-    """Per scene: mean density excess, max ``rho / rho0`` and the volume ratio ``[B]`` each."""
+# A fluid particle's neighbourhood is full where |sum_j (m_j / rho0) gradW_ij| h, the gradient of
+# the rest-volume colour field, is below this: 0 inside a lattice (and in a fluid expanded
+# uniformly), 0.07-0.14 next to a wall at its rest gap, 0.45-0.63 on a free surface (2D and 3D).
+FULL_NEIGHBORHOOD = 0.25
+
+
+def full_neighborhood(C, rho0: float, spacing: float, fluid):
+    """``[N]`` bool: fluid particles whose neighbourhood is full (:data:`FULL_NEIGHBORHOOD`),
+    from ``C_i = sum_j m_j gradW_ij`` (:attr:`torchsph.pairs.PairSums.C`)."""
+    return fluid & (C.norm(dim=1) * (spacing / rho0) < FULL_NEIGHBORHOOD)
+
+
+def density_stats(state, rho, rho0: float, initial_volume, num_scenes: int, full=None):
+    """Per scene ``[B]`` each: the mean density excess ``max(rho/rho0 - 1, 0)``, the max
+    ``rho / rho0``, the volume ratio ``sum m / max(rho, rho0) / V0``, and, given ``full`` (the
+    particles with a full neighbourhood, :func:`full_neighborhood`), what they miss: the mean
+    deficit ``max(1 - rho/rho0, 0)`` over those particles and the volume ratio that counts their
+    under-density (``m / rho`` for them, ``m / max(rho, rho0)`` at the free surface), which
+    grows where the fluid spreads apart (NaN without ``full``)."""
     b, B = state.batch, num_scenes
     fl = state.fluid.to(rho.dtype)
     nf = scatter_sum(fl, b, B).clamp(min=1.0)
@@ -68,7 +89,14 @@ def density_stats(state, rho, rho0: float, initial_volume, num_scenes: int):
     dmax = torch.full((B,), -math.inf, dtype=rho.dtype, device=rho.device)
     dmax = dmax.scatter_reduce(0, b, torch.where(state.fluid, rho / rho0, torch.full_like(rho, -math.inf)), "amax")
     vol = scatter_sum(state.mass * fl / rho.clamp(min=rho0), b, B) / initial_volume
-    return err, dmax, vol
+    if full is None:
+        nan = torch.full((B,), math.nan, dtype=rho.dtype, device=rho.device)
+        return err, dmax, vol, nan, nan
+    ff = full.to(rho.dtype)
+    deficit = scatter_sum((1.0 - rho / rho0).clamp(min=0.0) * ff, b, B) / scatter_sum(ff, b, B).clamp(min=1.0)
+    judged = torch.where(full, rho, rho.clamp(min=rho0))
+    vol_full = scatter_sum(state.mass * fl / judged, b, B) / initial_volume
+    return err, dmax, vol, deficit, vol_full
 
 
 def neighbor_stats(state, nbrs, num_scenes: int):
@@ -91,7 +119,7 @@ def step_info(state, num_scenes: int, *, step: int, t: float, dt: float, infos, 
     ekin = scatter_sum(0.5 * state.mass * speed2, b, B)
     vmax = torch.zeros(B, dtype=state.pos.dtype, device=state.pos.device).scatter_reduce(0, b, speed2, "amax").sqrt()
     nf = scatter_sum(fl, b, B)
-    err, dmax, vol, nmean, nmax = start_stats
+    err, dmax, vol, deficit, vol_full, nmean, nmax = start_stats
     return StepInfo(
         step=step,
         t=t,
@@ -102,6 +130,8 @@ def step_info(state, num_scenes: int, *, step: int, t: float, dt: float, infos, 
         density_error_avg=err.tolist(),
         density_max=dmax.tolist(),
         volume_ratio=vol.tolist(),
+        density_deficit_avg=deficit.tolist(),
+        volume_ratio_full=vol_full.tolist(),
         ekin=ekin.tolist(),
         vmax=vmax.tolist(),
         num_fluid=[int(x) for x in nf.tolist()],

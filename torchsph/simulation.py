@@ -10,6 +10,7 @@ import torch
 
 from . import diagnostics
 from ._checks import check_choice, check_device, check_positive
+from .boundary_models import BOUNDARY_MODELS, get_boundary_model
 from .boundary import EXIT_POLICIES, ParticleLeftDomain, exit_error, keep_out_of_walls, leaving, scene_row, wall_pseudo_masses
 from .buffers import Buffers
 from .context import PhaseTimer, StepContext
@@ -88,6 +89,9 @@ class Simulation:
         speed_limit: the fluid speed (m/s) above which a step counts as diverged; default per
             scene ten times the larger of its initial fluid speed, its wall speeds, the free-fall
             speed ``sqrt(2 g H)`` over its domain height and 1 m/s.
+        boundary_model: the pressure a wall sample carries, a name of
+            ``torchsph.boundary_models.BOUNDARY_MODELS``: ``"akinci"`` (``p_b = 0``) or
+            ``"mirror"`` (``p_b = p_i``, pressure mirroring).
     """
 
     def __init__(
@@ -107,6 +111,7 @@ class Simulation:
         max_retries: int = 4,
         speed_limit: Optional[float] = None,
         wall_distance: float = 0.75,
+        boundary_model: str = "akinci",
     ):
         if isinstance(scenes, (Scene, str)):
             scenes = [scenes]
@@ -115,6 +120,7 @@ class Simulation:
             raise ValueError("Simulation needs at least one scene")
         self._check_compatible(scenes)
         self.source = get_source_term(source)
+        self.walls = get_boundary_model(boundary_model)
         # the scene's own solver settings (a scene file's), then the caller's
         asked = {**scenes[0].solver, **(vars(solver) if isinstance(solver, SolverConfig) else (solver or {}))}
         self.config = SolverConfig.from_dict(asked)
@@ -492,7 +498,7 @@ class Simulation:
     def _context(self, nbrs, sums, rho, dt) -> StepContext:
         return StepContext(state=self.state, nbrs=nbrs, sums=sums, kernel=self.kernel, rho=rho, rho0=self.rho0,
                            dt=dt, t=self.t, domain=self.domain, num_scenes=self.num_scenes,
-                           clamp=self.clamp_mask, mean_free=self.mean_free, step=self.step_count)
+                           clamp=self.clamp_mask, mean_free=self.mean_free, step=self.step_count, walls=self.walls)
 
     def _nonpressure(self, ctx: StepContext) -> torch.Tensor:
         st = self.state
@@ -557,7 +563,8 @@ class Simulation:
     def _statistics(self, ctx, nbrs, update, ms) -> StepInfo:
         """Statistics apart from the phases: the density and neighbours of the step's start,
         the kinematics of its end."""
-        start = diagnostics.density_stats(ctx.state, ctx.rho, self.rho0, self.initial_volume, self.num_scenes)
+        full = diagnostics.full_neighborhood(ctx.sums.C, self.rho0, self.spacing, ctx.fluid)
+        start = diagnostics.density_stats(ctx.state, ctx.rho, self.rho0, self.initial_volume, self.num_scenes, full)
         start = start + diagnostics.neighbor_stats(ctx.state, nbrs, self.num_scenes)
         return diagnostics.step_info(self.state, self.num_scenes, step=self.step_count, t=self.t, dt=ctx.dt,
                                      infos=update.infos, start_stats=start, ms=ms, spacing=self.spacing,
@@ -648,7 +655,8 @@ class Simulation:
 
     def _settings(self) -> dict:
         return {"source": self.source.name, "solver": dict(vars(self.config)), "fixed_dt": self.fixed_dt,
-                "cfl": self.cfl, "dt_max": self.dt_max, "dtype": str(self.dtype), "operator": self.operator}
+                "cfl": self.cfl, "dt_max": self.dt_max, "dtype": str(self.dtype), "operator": self.operator,
+                "boundary_model": self.walls.name}
 
     def load_state_dict(self, sd: dict) -> "Simulation":
         """Continue from :meth:`state_dict` of a simulation built the same way (same scenes,

@@ -11,7 +11,8 @@ Tags, one group per scene of a batch (``scene0/``, ``scene1/``, ...):
 * ``sceneK/iterations/<solve>``, ``sceneK/residual/<solve>`` (solve: DI, or VD and PS),
   ``sceneK/converged/<solve>`` (1: tolerance reached, 0: stopped at ``max_iter``)
 * ``sceneK/density/error_mean``, ``sceneK/density/error_max`` (max rho/rho0 - 1),
-  ``sceneK/volume_ratio``, ``sceneK/ekin``, ``sceneK/vmax``, ``sceneK/cfl``, ``sceneK/dt``,
+  ``sceneK/density/deficit_mean`` (under-density where the neighbourhood is full),
+  ``sceneK/volume_ratio``, ``sceneK/volume_ratio_full`` (counting that under-density), ``sceneK/ekin``, ``sceneK/vmax``, ``sceneK/cfl``, ``sceneK/dt``,
   ``sceneK/neighbors/mean``, ``sceneK/neighbors/max``
 * ``sceneK/ms/<phase>``: wall time of neighbours, density, forces, each solve (``solve_VD`` ...),
   pressure (all solves with the operator build), integrate and total. Phases are timed for the
@@ -168,8 +169,9 @@ class TensorBoardLogger(Observer):
             "torchsph solver": {
                 "iterations per step (DI, VD, PS)": ["Multiline", [r"scene\d+/iterations/(DI|VD|PS)"]],
                 "final residual per solve": ["Multiline", [r"scene\d+/residual/.*"]],
-                "density error": ["Multiline", [r"scene\d+/density/error_mean", r"scene\d+/density/error_max"]],
-                "volume ratio": ["Multiline", [r"scene\d+/volume_ratio"]],
+                "density error": ["Multiline", [r"scene\d+/density/error_mean", r"scene\d+/density/error_max",
+                                                r"scene\d+/density/deficit_mean"]],
+                "volume ratio": ["Multiline", [r"scene\d+/volume_ratio", r"scene\d+/volume_ratio_full"]],
                 "wall time per phase (ms)": ["Multiline", [r"scene0/ms/.*"]],
             }
         }
@@ -200,6 +202,9 @@ class TensorBoardLogger(Observer):
                 values[f"{g}/density/error_mean"] = info.density_error_avg[k]
                 values[f"{g}/density/error_max"] = info.density_max[k] - 1.0
                 values[f"{g}/volume_ratio"] = info.volume_ratio[k]
+                if info.volume_ratio_full:
+                    values[f"{g}/density/deficit_mean"] = info.density_deficit_avg[k]
+                    values[f"{g}/volume_ratio_full"] = info.volume_ratio_full[k]
                 values[f"{g}/ekin"] = info.ekin[k]
                 values[f"{g}/vmax"] = info.vmax[k]
                 values[f"{g}/cfl"] = info.vmax[k] * info.dt / sim.spacing

@@ -10,8 +10,11 @@ from typing import Optional
 
 from .._checks import check_choice
 from .jacobi import JacobiSettings
+from .solvers import SOLVERS
 
 SOLVES = ("DI", "VD", "PS")
+# the method of each solve where the settings name none (SolverConfig.solver)
+DEFAULT_SOLVERS = {"DI": "jacobi", "VD": "cg", "PS": "cg"}
 
 
 @dataclass(frozen=True)
@@ -22,6 +25,7 @@ class SolveSpec:
     jacobi: JacobiSettings  # tolerance, relaxation, iteration bounds, residual norm
     warm: float  # start from warm * (this solve's pressure of the previous step)
     warm_dense: Optional[float] = None  # warm factor of particles at or above rest density (None: warm)
+    solver: str = "jacobi"  # the iterative method, a name of torchsph.pressure.SOLVERS
 
 
 @dataclass(frozen=True)
@@ -55,6 +59,16 @@ class SolverConfig:
     accel_vd: Optional[str] = None
     accel_ps: Optional[str] = None
     chebyshev_rho: float = 0.0
+    # the iterative method, a name of torchsph.pressure.SOLVERS: "jacobi" (relaxed Jacobi, the
+    # paper's) or "cg" (conjugate gradients with the clamp as a bound, pressure/cg.py). solver:
+    # every solve; solver_di / solver_vd / solver_ps: one solve (over solver). Unset, each solve
+    # takes DEFAULT_SOLVERS (docs/solver.md, "Solvers": the hard-case suite passes for every
+    # source term with it, and the DI solve, which converges in a few iterations where it is
+    # used, keeps the cheaper fused Jacobi sweep)
+    solver: Optional[str] = None
+    solver_di: Optional[str] = None
+    solver_vd: Optional[str] = None
+    solver_ps: Optional[str] = None
     record_history: bool = False  # keep the residual of every iteration (SolveInfo.history)
 
     @classmethod
@@ -103,8 +117,10 @@ class SolverConfig:
         jacobi = JacobiSettings(tol=getattr(self, f"tol_{key}"), omega=self.omega, min_iter=self.min_iter,
                                 max_iter=self.max_iter, norm=self.residual, accel=self.accel if accel is None else accel,
                                 chebyshev_rho=self.chebyshev_rho)
+        solver = getattr(self, f"solver_{key}") or self.solver or DEFAULT_SOLVERS[solve]
+        check_choice("pressure solver", solver, SOLVERS)
         return SolveSpec(solve, jacobi, getattr(self, f"warm_{key}"),
-                         self.warm_vd_dense if solve == "VD" else None)
+                         self.warm_vd_dense if solve == "VD" else None, solver)
 
     def warm(self, solve: str) -> float:
         """The warm-start factor of solve ``"DI"``, ``"VD"`` or ``"PS"``."""

@@ -3,7 +3,8 @@
 ``(A p)_i`` is the density change of fluid particle ``i`` over one step ``dt`` caused by the
 pressure accelerations of ``p``:
 
-    a^p_i   = -sum_j m_j (p_i / rho_i^2 + p_j / rho_j^2) gradW_ij       (p_b = 0 on walls)
+    a^p_i   = -sum_j m_j (p_i / rho_i^2 + p_j / rho_j^2) gradW_ij - (p_i / rho_i^2) c_i
+                                  (p_b = 0 on walls; c_i: the boundary model's wall term)
     (A p)_i = dt^2 sum_j m_j (a^p_i - a^p_j) . gradW_ij                  (a^p_b = 0 on static walls)
 
 so that solving ``A p = s`` makes the predicted density change meet a source ``s``. Both are
@@ -11,7 +12,7 @@ the sums of :class:`torchsph.pairs.PairSums` (the ones the momentum update uses)
 application is two passes over the pairs. The diagonal, for the Jacobi update, is
 
     a_ii = dt^2 [ d_ii . C_i - sum_{j fluid} m_j d_ji . gradW_ij ],
-    C_i = sum_j m_j gradW_ij,  d_ii = -C_i / rho_i^2,  d_ji = m_i / rho_i^2 gradW_ij
+    C_i = sum_j m_j gradW_ij,  d_ii = -(C_i + c_i) / rho_i^2,  d_ji = m_i / rho_i^2 gradW_ij
 """
 
 from __future__ import annotations
@@ -55,10 +56,13 @@ class IISPHOperator:
         dt: the time step.
         v: a velocity ``[N, d]`` whose density rate the caller will ask for (the step's ``v*``):
             made in the diagonal's pass, which saves a pass over the pairs.
+        wall: the boundary model's wall coefficient ``c [N, d]``
+            (:meth:`torchsph.boundary_models.BoundaryModel.wall_coefficient`): the walls add
+            ``-(p_i / rho_i^2) c_i`` to ``a^p_i``; ``None``: ``p_b = 0``.
     """
 
     def __init__(self, sums: PairSums, rho: torch.Tensor, fluid: torch.Tensor, dt: float,
-                 v: Optional[torch.Tensor] = None):
+                 v: Optional[torch.Tensor] = None, wall: Optional[torch.Tensor] = None):
         self.sums = sums
         self.dt = float(dt)
         self.fluid = fluid
@@ -68,7 +72,9 @@ class IISPHOperator:
         # g2_i = sum_{j fluid} m_j |gradW_ij|^2; with v, its density rate from the same pass
         C, g2, *rate = sums.gradient_norms(mass * fl, v)
         self._rate = _remember(v, rate[0]) if v is not None else None
-        self.diag = -(self.dt**2) * self.inv_rho2 * ((C * C).sum(1) + mass * g2)
+        self.wall = wall
+        own = C if wall is None else C + wall  # the coefficient of P_i in a^p_i
+        self.diag = -(self.dt**2) * self.inv_rho2 * ((own * C).sum(1) + mass * g2)
         self._flags = None  # (valid, clamp, flags) of the solve sweeping now
         self._next = None  # (p', P' = p' / rho^2) of the last sweep
         self._acc = None  # _remember(p, a^p(p)) of the last p
@@ -83,9 +89,21 @@ class IISPHOperator:
         shared one: do not write into it."""
         a = _recall(self._acc, p)
         if a is None:
-            a = self.sums.pressure_acceleration(p * self.inv_rho2)
+            a = self._pressure_acceleration(p * self.inv_rho2)
             self._acc = _remember(p, a)
         return a
+
+    def _pressure_acceleration(self, P: torch.Tensor) -> torch.Tensor:
+        """``a^p`` of ``P = p / rho^2``: the pair sums' (``p_b = 0``) and the walls' own term."""
+        acc = self.sums.pressure_acceleration(P)
+        return acc if self.wall is None else acc - P.unsqueeze(1) * self.wall
+
+    def response(self, P: torch.Tensor):
+        """``(a^p, A p)`` for the pressure given as ``P = p / rho^2`` (``P = 0`` on boundary
+        rows): the pressure acceleration and the density change it causes in one step, two
+        passes over the pairs. The form the conjugate-gradient solver works in."""
+        acc = self._pressure_acceleration(P)
+        return acc, self.dt**2 * self.sums.density_rate(acc)
 
     def density_rate(self, v: torch.Tensor) -> torch.Tensor:
         """``sum_j m_j (v_i - v_j) . gradW_ij`` ``[N]`` (boundary velocities as given)."""
@@ -114,7 +132,7 @@ class IISPHOperator:
                 flags = flags | (clamp.to(torch.uint8) << 1)
             self._flags = (valid, clamp, flags)
         P = self._next[1] if self._next is not None and self._next[0] is p else p * self.inv_rho2
-        acc = self.sums.pressure_acceleration(P)  # P' of the sweep before is p' * (1 / rho^2): these bits
+        acc = self._pressure_acceleration(P)  # P' of the sweep before is p' * (1 / rho^2): these bits
         out = self.sums.jacobi_sweep(acc, p, rhs, inv, self.inv_rho2, self._flags[2], batch, self.dt**2, use_max,
                                      num_scenes, extrapolate)
         if out is None:

@@ -11,7 +11,7 @@ from ..context import PhaseTimer, StepContext
 from ..ops import scene_mean
 from .config import SolverConfig
 from .iisph import IISPHOperator
-from .jacobi import relaxed_jacobi
+from .solvers import SolveResult, get_solver
 
 
 class PressureProblem:
@@ -31,7 +31,8 @@ class PressureProblem:
                  warm: Dict[str, torch.Tensor], timer: PhaseTimer, record_history: bool = False):
         self.ctx, self.v_star, self.config, self.warm, self.timer = ctx, v_star, config, warm, timer
         self.record_history = record_history
-        self.op = IISPHOperator(ctx.sums, ctx.rho, ctx.fluid, ctx.dt, v=v_star)
+        wall = None if ctx.walls is None else ctx.walls.wall_coefficient(ctx.sums, ctx.state.boundary)
+        self.op = IISPHOperator(ctx.sums, ctx.rho, ctx.fluid, ctx.dt, v=v_star, wall=wall)
         self.dt, self.rho, self.rho0 = ctx.dt, ctx.rho, ctx.rho0
         self.fluid_col = ctx.fluid_col
 
@@ -39,12 +40,13 @@ class PressureProblem:
         """``rho_i + dt sum_j m_j (v_i - v_j) . gradW_ij`` on the current neighbourhood."""
         return self.rho + self.dt * self.op.density_rate(v)
 
-    def solve(self, name: str, rhs: torch.Tensor):
-        """Relaxed Jacobi for ``A p = rhs`` with the settings of solve ``name``: ``(p, SolveInfo)``."""
+    def solve(self, name: str, rhs: torch.Tensor) -> SolveResult:
+        """``A p = rhs`` by the method and settings of solve ``name``: its pressure, the
+        pressure's acceleration and the :class:`SolveInfo`."""
         with self.timer(f"solve_{name}"):
             return self._solve(name, rhs)
 
-    def _solve(self, name: str, rhs: torch.Tensor):
+    def _solve(self, name: str, rhs: torch.Tensor) -> SolveResult:
         ctx, spec = self.ctx, self.config.spec(name)
         b, fluid = ctx.batch, ctx.fluid
         if ctx.mean_free is not None:
@@ -62,12 +64,12 @@ class PressureProblem:
                 # compressed particles (interior, not splashes) keep more of their pressure
                 factor = torch.where(self.rho >= self.rho0, spec.warm_dense, factor)
             p0 = factor * prev
-        p, info = relaxed_jacobi(
-            self.op.apply, self.op.diag, rhs, p0, spec.jacobi, mask=fluid, batch=b, num_scenes=ctx.num_scenes,
-            scale=self.rho0, clamp=ctx.clamp, record_history=self.record_history, sweep=self.op.sweep,
+        result = get_solver(spec.solver)(
+            self.op, rhs, p0, spec.jacobi, mask=fluid, batch=b, num_scenes=ctx.num_scenes, scale=self.rho0,
+            clamp=ctx.clamp, record_history=self.record_history,
         )
-        self.warm[name] = p
-        return p, info
+        self.warm[name] = result.p
+        return result
 
     def resample(self, v: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
         """Eq. 17: ``v_i + (grad v)_i shift_i``, the velocity ``v`` at positions moved by

@@ -1,7 +1,7 @@
 """The three pressure-Poisson source terms (paper section 3) as small objects on one solver.
 
 Each source term turns the step's predicted velocity ``v*`` into the corrected velocity through
-:meth:`PressureProblem.solve`, the one relaxed-Jacobi solve of the step's IISPH operator, and
+:meth:`PressureProblem.solve`, a solve of the step's IISPH operator (``pressure/solvers.py``), and
 says how the positions move: ``x(t+dt) = x(t) + dt v_adv + shift`` (:class:`Update`).
 
 * ``DI`` (eq. 11): ``s_i = rho0 - rho*_i``, the predicted density error.
@@ -59,9 +59,9 @@ class _SingleSolve(SourceTerm):
 
     def advance(self, problem) -> Update:
         (name,) = self.solves
-        p, info = problem.solve(name, self.rhs(problem, problem.v_star))
-        vel = problem.v_star + problem.dt * problem.op.acceleration(p)
-        return Update(vel=vel, p=p, advect=vel, infos={name: info})
+        sol = problem.solve(name, self.rhs(problem, problem.v_star))
+        vel = problem.v_star + problem.dt * sol.acceleration
+        return Update(vel=vel, p=sol.p, advect=vel, infos={name: sol.info})
 
 
 @register_source_term("DI")
@@ -100,7 +100,7 @@ class VelocityDivergenceParticleShift(SourceTerm):
         vd = self.vd.advance(problem)  # v'; the positions move with it to x** = x + dt v'
         v_prime = vd.vel
         # a DI source for v': rho** on the current neighbourhood
-        p_shift, info = problem.solve("PS", DensityInvariance.rhs(problem, v_prime))
-        shift = problem.dt**2 * problem.op.acceleration(p_shift) * problem.fluid_col  # positions only
+        ps = problem.solve("PS", DensityInvariance.rhs(problem, v_prime))
+        shift = problem.dt**2 * ps.acceleration * problem.fluid_col  # positions only
         vel = problem.resample(v_prime, shift)  # eq. 17 with eq. 19's gradient, neighbourhood of x(t)
-        return Update(vel=vel, p=vd.p, advect=v_prime, shift=shift, infos={**vd.infos, "PS": info})
+        return Update(vel=vel, p=vd.p, advect=v_prime, shift=shift, infos={**vd.infos, "PS": ps.info})

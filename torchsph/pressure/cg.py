@@ -1,0 +1,143 @@
+"""Conjugate gradients for the IISPH pressure system, with the free-surface clamp ``p >= 0`` as a
+bound constraint handled by a primal-dual active set (Hintermüller, Ito & Kunisch 2003),
+Jacobi-preconditioned, batched over scenes.
+
+Why it converges where relaxed Jacobi does not: Jacobi removes an error that is smooth over ``n``
+particle layers (the hydrostatic pressure a warm start leaves out, in deep water) at about
+``1 - c / n^2`` per iteration, conjugate gradients at about ``1 - c / n``.
+
+The system is symmetric in ``P = p / rho^2``: with the operator's pair sums,
+``(A p)_i = dt^2 D(a^p)_i`` where ``D(v)_i = sum_j m_j (v_i - v_j) . gradW_ij`` is the density
+rate and ``a^p = -D^T P`` is the pressure acceleration (``-sum_j m_j (P_i + P_j) gradW_ij``,
+``P_b = 0`` on walls), the transpose of ``D`` wherever the fluid particles of a scene share one
+mass. So ``K = -dt^2 D D^T`` (in ``P``) is symmetric positive semi-definite, and ``A p = s``
+with ``p >= 0`` on the clamped rows is the minimisation of ``P.K P / 2 + s.P`` over
+``P >= 0`` there. Its gradient ``K P + s`` is the residual ``s - A p`` that relaxed Jacobi
+measures, and its optimality conditions are the clamp rule of relaxed Jacobi: ``r_i = 0`` on
+free rows, ``r_i >= 0`` on a clamped row at ``p_i = 0``. (A boundary model with a wall term
+keeps the symmetry: the term is ``c_i . C_i`` on the diagonal and ``m_j c_j . gradW_ij`` off it,
+which is symmetric to first order only; the solve still meets the same residual test.)
+
+The solve works on the Jacobi-scaled system (``y = sqrt(K_ii) P``: unit diagonal, the same
+bounds). It holds the clamped rows at ``p = 0`` (the active set, first those the start value
+has at 0 with a residual asking for less) and runs conjugate gradients on the other rows; when a
+scene's free rows meet the tolerance, its active set is renewed from the optimality conditions
+(rows at ``p < 0`` join, held rows asking for a positive pressure leave), the pressures are
+clamped and the gradient is made fresh. A scene stops when the whole residual test passes right
+after such a renewal, so the pressure returned is feasible and its residual is the one reported.
+Each iteration is one application of the operator (a renewal one more); the acceleration of
+the iterate is carried along, so the momentum update costs no pass. ``SolveInfo.iterations``
+counts the applications, comparable with relaxed Jacobi's (one each).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..pairs import scatter_sum
+from .jacobi import JacobiSettings, SolveInfo
+from .solvers import SolveResult, register_solver
+
+
+@register_solver("cg")
+def cg(op, rhs, p0, settings: JacobiSettings, *, mask, batch, num_scenes, scale, clamp,
+       record_history=False) -> SolveResult:
+    """Active-set conjugate gradients on ``op`` (module docstring); stops as relaxed Jacobi does
+    (``settings``: ``tol``, ``norm``, ``min_iter``, ``max_iter``)."""
+    B = num_scenes
+    diag, inv_rho2 = op.diag, op.inv_rho2
+    amax = diag.abs().max() if diag.numel() else diag.new_zeros(())
+    valid = mask & (diag.abs() > 1e-9 * amax)  # the unknowns, as relaxed Jacobi picks them
+    zero = torch.zeros_like(rhs)
+    one = torch.ones_like(rhs)
+    k_ii = torch.where(valid, -diag / torch.where(valid, inv_rho2, one), zero)
+    S = torch.where(valid, k_ii.clamp_min(torch.finfo(rhs.dtype).tiny).rsqrt(), zero)  # P = S y
+    bound = valid & clamp if clamp is not None else torch.zeros_like(valid)
+
+    def dot(a, b):
+        return (a * b).sum().reshape(1) if B == 1 else scatter_sum(a * b, batch, B)
+
+    def per_row(x):  # a per-scene value [B] on the rows
+        return x if B == 1 else x[batch]
+
+    def apply(y):
+        """``(a^p(P), K~ y)`` for ``P = S y``: ``K~ = S K S`` and ``K P = -A p``."""
+        acc, Ap = op.response(S * y)
+        return acc, -S * Ap
+
+    count = scatter_sum(mask.to(rhs.dtype), batch, B).clamp(min=1.0) * scale
+    use_max = settings.norm == "max"
+
+    def measure(err_i):
+        if use_max:
+            return err_i.new_zeros(B).scatter_reduce(0, batch, err_i, "amax") / scale
+        return (err_i.sum().reshape(1) if B == 1 else scatter_sum(err_i, batch, B)) / count
+
+    def errors(y, g, held):
+        """``|r_i|`` as relaxed Jacobi counts it (``r = g / S``): 0 on a held row asking for less."""
+        r = torch.where(valid, g / torch.where(valid, S, one), zero)
+        return torch.where(held & (r >= 0), zero, r.abs())
+
+    Ss = S * rhs
+    y = torch.where(valid, p0 * inv_rho2 / torch.where(valid, S, one), zero)
+    y = torch.where(bound, y.clamp(min=0.0), y)
+    acc, Ky = apply(y)
+    g = Ky + Ss
+    held = bound & (y <= 0) & (g >= 0)  # the active set: clamped rows held at p = 0
+    free_g = torch.where(valid & ~held, g, zero)
+    direction = -free_g
+    gg = dot(free_g, free_g)
+    iterations = torch.zeros(B, dtype=torch.long, device=rhs.device)
+    active = torch.ones(B, dtype=torch.bool, device=rhs.device)
+    history = [] if record_history else None
+    initial = None
+    renewed = torch.ones(B, dtype=torch.bool, device=rhs.device)  # the test just after a renewal counts
+    while True:
+        err_i = errors(y, g, held)
+        err = measure(err_i)
+        free_err = measure(torch.where(held, zero, err_i) * (valid & ~held))
+        if initial is None:
+            initial = err
+        if record_history:
+            history.append(err)
+        done = (renewed & (err <= settings.tol) & (iterations >= settings.min_iter)) | (iterations >= settings.max_iter)
+        active = active & ~done
+        if int(active.sum()) == 0:  # the one sync per iteration, as in relaxed Jacobi
+            break
+        renew = active & (free_err <= settings.tol) & ~renewed
+        if bool(renew.any()):
+            # new active set from the optimality conditions, pressures clamped, a fresh gradient
+            rows = per_row(renew) if B > 1 else renew.expand_as(y)
+            y = torch.where(rows & bound, y.clamp(min=0.0), y)
+            acc, Ky = apply(y)
+            g = Ky + Ss
+            held = torch.where(rows, bound & (y <= 0) & (g >= 0), held)
+            free_g = torch.where(valid & ~held, g, zero)
+            direction = torch.where(rows, -free_g, direction)
+            gg = torch.where(renew, dot(free_g, free_g), gg)
+            iterations += renew.long()  # the other scenes wait for this application
+            renewed = renew
+            continue
+        renewed = torch.zeros_like(renewed)
+        acc_d, Kd = apply(direction)
+        dKd = dot(direction, Kd)
+        alpha = torch.where(active & (dKd > 0), gg / torch.where(dKd > 0, dKd, torch.ones_like(dKd)),
+                            torch.zeros_like(dKd))
+        a = per_row(alpha)
+        y = y + a * direction
+        g = g + a * Kd
+        acc = acc + a.unsqueeze(-1) * acc_d if B > 1 else acc + alpha * acc_d
+        free_g = torch.where(valid & ~held, g, zero)
+        gg_new = dot(free_g, free_g)
+        beta = torch.where(gg > 0, gg_new / torch.where(gg > 0, gg, torch.ones_like(gg)), torch.zeros_like(gg))
+        direction = -free_g + per_row(beta) * direction
+        gg = gg_new
+        iterations += active.long()
+    if bool((bound & (y < 0)).any()):  # stopped at max_iter between renewals: return a feasible p
+        y = torch.where(bound, y.clamp(min=0.0), y)
+        acc, Ky = apply(y)
+        g = Ky + Ss
+        err = measure(errors(y, g, bound & (y <= 0)))
+    P = S * y
+    p = torch.where(valid, P / torch.where(valid, inv_rho2, one), zero)
+    return SolveResult(p, acc, SolveInfo(iterations, err, err <= settings.tol, history, initial))
