@@ -29,16 +29,16 @@ sys.path.insert(0, os.path.join(HERE, ".."))
 
 import torch  # noqa: E402
 
-from torchsph import Simulation, _native, make_scene, pairs  # noqa: E402
+from torchsph import Simulation, _native, make_scene  # noqa: E402
 
 ANCHOR = os.path.join(HERE, "..", "..", "shared", "anchors", "splishsplash", "run_anchor.py")
 
 
 def run_torchsph(source, dt, args, tol_di=None, accel="default", sums="compiled"):
     """One configuration; ``sums``: the IISPH operator's pair sums as the compiled passes
-    (where they run) or the sparse products (``torchsph.pairs.COMPILED_SUMS``)."""
-    pairs.COMPILED_SUMS = sums == "compiled"
-    compiled = pairs.COMPILED_SUMS and _native.load() is not None
+    (where they run) or the sparse products (the compiled loops off: ``torchsph._native.COMPILED``)."""
+    _native.COMPILED = sums == "compiled"
+    compiled = _native.use_compiled() and _native.load() is not None
     scene = make_scene("corner_dam_3d", block=args.block, spacing=args.spacing, wall_gap=1.1)
     # accel: the iterative method of every solve, "jacobi" or "chebyshev" (relaxed Jacobi, plain
     # or accelerated) or "cg" (conjugate gradients, pressure/cg.py); "default": the package's
@@ -58,7 +58,7 @@ def run_torchsph(source, dt, args, tol_di=None, accel="default", sums="compiled"
     solve_ms = sum(v for r in rows for k, v in r.ms.items() if k.startswith("solve_"))  # the Jacobi loops alone
     num_pairs = sim._pairs()[0].i.numel()  # the last state's pairs, outside the timed steps
     traffic = bytes_per_iteration(sim.state.num_particles, num_pairs, 3, sim.dtype, compiled=compiled)
-    pairs.COMPILED_SUMS = True
+    _native.COMPILED = None
     return dict(
         code="torchsph", method=(source if tol_di is None else f"{source} (tol_di={tol_di:g})")
         + ("" if accel == "default" else f" ({accel})") + ("" if compiled else " (sparse sums)"), dt=dt, fluid=scene.num_fluid, boundary=scene.num_boundary,

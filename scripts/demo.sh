@@ -5,7 +5,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/_venv.sh
 OUT=${1:-runs/dam_break_2d}
-# the dense-particle VD warm start (docs/solver.md, "Warm starts") lets every solve converge here
-"$VENV/bin/torchsph" run dam_break_2d --source VD+PS --t-end 0.4 --frame-dt 0.05 --out "$OUT" --overwrite \
-    --set solver.warm_vd_dense=1.0
+# at the package's defaults (every solve converges here)
+"$VENV/bin/torchsph" run dam_break_2d --source VD+PS --t-end 0.4 --frame-dt 0.05 --out "$OUT" --overwrite
 echo "output: $(cd "$OUT" && pwd) (stats.jsonl, summary.json, trajectory.npz, tensorboard/)"

@@ -149,14 +149,10 @@ CASE_RTOL = {"di_hydro_scatter_f32": RTOL[np.dtype(np.float32)], "cli_generate":
 
 
 def _without_compiled(fn):
-    from torchsph import boundary, kernels, pairs
+    from torchsph import _native
 
-    saved = pairs.COMPILED_SUMS, kernels.COMPILED_KERNELS, boundary.COMPILED_WALLS
-    pairs.COMPILED_SUMS = kernels.COMPILED_KERNELS = boundary.COMPILED_WALLS = False
-    try:
+    with _native.compiled_loops(False):
         return fn()
-    finally:
-        pairs.COMPILED_SUMS, kernels.COMPILED_KERNELS, boundary.COMPILED_WALLS = saved
 
 
 def run_case(name, compiled=False):

@@ -1,5 +1,5 @@
 """The package's structure: which module may import which (docs/architecture.md), the observer
-protocol, the per-scene buffers, the deprecated module paths and the registries."""
+protocol, the per-scene buffers and the registries."""
 
 import ast
 import importlib
@@ -17,7 +17,7 @@ PKG = os.path.dirname(torchsph.__file__)
 
 # layers, lowest first: a module may import only from its own layer or a lower one
 LAYERS = [
-    {"_checks", "_registry", "_moved", "_native", "_version", "domain", "kernels", "state"},
+    {"_checks", "_registry", "_native", "_version", "domain", "kernels", "state"},
     {"neighbors"},
     {"pairs", "ops"},
     {"context", "observers", "diagnostics", "boundary", "boundary_models", "buffers", "forces", "pressure", "io.files", "io.render", "io.vtk",
@@ -25,8 +25,7 @@ LAYERS = [
     {"scenes", "io.writers", "io.movie"},
     {"simulation", "io.tensorboard"},
     {"runner", "data"},
-    {"cli", "datagen", "jacobi", "iisph", "source_terms", "geometry", "tensorboard", "render", "__init__",
-     "__main__"},
+    {"cli", "__init__", "__main__"},
 ]
 
 
@@ -112,23 +111,10 @@ def test_an_observer_implements_only_what_it_needs():
     assert only.steps == [1, 2, 3]
 
 
-def test_an_observer_without_hooks_is_refused_and_log_step_still_works():
+def test_an_observer_without_hooks_is_refused():
     sim = Simulation(make_scene("dam_break_2d", spacing=0.1), source="DI", dt=0.005)
     with pytest.raises(ValueError, match="implements none of on_start, wants_history, on_step, on_end"):
         sim.add_observer(object())
-
-    class Old:
-        def __init__(self):
-            self.n = 0
-
-        def log_step(self, sim, info):
-            self.n += 1
-
-    old = Old()
-    with pytest.warns(DeprecationWarning, match="name the method on_step"):
-        sim.add_observer(old)
-    sim.step()
-    assert old.n == 1
 
 
 def test_run_lands_on_every_multiple_of_land_every():
@@ -169,18 +155,6 @@ def test_reset_clock_keeps_the_state_and_forgets_warm_starts():
     pos = sim.state.pos.clone()
     sim.reset_clock()
     assert sim.t == 0.0 and sim.step_count == 0 and sim.warm == {} and torch.equal(sim.state.pos, pos)
-
-
-@pytest.mark.parametrize("old, new", [("jacobi", "pressure.jacobi"), ("iisph", "pressure.iisph"),
-                                      ("source_terms", "pressure.source_terms"), ("geometry", "scenes.geometry"),
-                                      ("tensorboard", "io.tensorboard"), ("render", "io.render")])
-def test_old_module_paths_still_import_and_say_where_the_code_went(old, new):
-    sys.modules.pop(f"torchsph.{old}", None)
-    with pytest.warns(DeprecationWarning, match=f"torchsph.{old} moved to torchsph.{new}"):
-        mod = importlib.import_module(f"torchsph.{old}")
-    target = importlib.import_module(f"torchsph.{new}")
-    public = [n for n in dir(target) if not n.startswith("_") and not isinstance(getattr(target, n), type(os))]
-    assert public and all(getattr(mod, n) is getattr(target, n) for n in public)
 
 
 @pytest.mark.parametrize("registry", [torchsph.KERNELS, torchsph.FORCES, torchsph.SCENES, torchsph.SOURCE_TERMS])

@@ -211,19 +211,6 @@ def test_a_family_name_is_registered_once():
     assert FAMILIES["dam_break_2d"].scene == "dam_break_2d"
 
 
-def test_the_old_module_name_still_imports_with_a_deprecation_warning(monkeypatch):
-    import importlib
-
-    import torchsph.data
-
-    monkeypatch.delitem(sys.modules, "torchsph.datagen", raising=False)
-    with pytest.warns(DeprecationWarning, match="torchsph.datagen moved to torchsph.data"):
-        old = importlib.import_module("torchsph.datagen")
-    for name in torchsph.data.__all__:
-        assert getattr(old, name) is getattr(torchsph.data, name), name
-    assert old.FORMATS == ("lagrangebench", "gns", "native")
-
-
 def test_bad_config():
     with pytest.raises(ValueError, match="unknown family 'dambreak'"):
         GenerateConfig(family="dambreak")

@@ -948,11 +948,11 @@ def test_every_retry_starts_from_the_step_s_own_warm_start():
 def test_the_wall_constraint_holds_a_particle_moved_far_at_an_angle(compiled, monkeypatch):
     """A particle next to the floor, moved in one step far through it at an angle (as an
     unconverged shift can), ends on the fluid side of every wall particle it neighboured."""
-    from torchsph import Domain, ParticleState, boundary
+    from torchsph import Domain, ParticleState, _native
     from torchsph.boundary import keep_out_of_walls
     from torchsph.scenes.geometry import box_walls
 
-    monkeypatch.setattr(boundary, "COMPILED_WALLS", compiled)
+    monkeypatch.setattr(_native, "COMPILED", compiled)
 
     h = 0.05
     walls = box_walls([0.0, 0.0], [1.0, 1.0], h)
@@ -989,7 +989,7 @@ def test_compiled_wall_constraint_gives_the_torch_passes_bits(monkeypatch):
         before = pos.clone(), vel.clone()
         out = {}
         for compiled in (False, True):
-            monkeypatch.setattr(boundary, "COMPILED_WALLS", compiled)
+            monkeypatch.setattr(_native, "COMPILED", compiled)
             out[compiled] = keep_out_of_walls(pos, vel, nb, st.boundary, sim.domain, 0.75 * sim.spacing)
         assert boundary._keep_out_compiled(pos, vel, nb, st.boundary, sim.domain, 0.75 * sim.spacing, 4) is not None
         assert torch.equal(pos, before[0]) and torch.equal(vel, before[1])
@@ -1003,7 +1003,7 @@ def test_compiled_wall_constraint_gives_the_torch_passes_bits(monkeypatch):
             v2[st.boundary] = wall_vel
             res = {}
             for compiled in (False, True):
-                monkeypatch.setattr(boundary, "COMPILED_WALLS", compiled)
+                monkeypatch.setattr(_native, "COMPILED", compiled)
                 res[compiled] = keep_out_of_walls(pos, v2, nb, st.boundary, sim.domain, 0.75 * sim.spacing)[1]
             a, b = res[True], res[False]
             assert torch.equal(a.isnan(), b.isnan()) and (wall_vel == 0 or bool(a.isnan().any()))

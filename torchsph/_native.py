@@ -21,6 +21,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+from contextlib import contextmanager
 from typing import Optional
 
 _SOURCES = [os.path.join(os.path.dirname(__file__), "csrc", name)
@@ -90,6 +91,28 @@ def _compile() -> str:
 def disabled() -> bool:
     """Whether ``TORCHSPH_NO_COMPILE`` asks for pure torch (the search, the kernels and the operator sums)."""
     return os.environ.get("TORCHSPH_NO_COMPILE", "0") not in ("", "0")
+
+
+# The one switch for the compiled loops (the search's "auto" choice, the kernel pass, the
+# operator sums and the fused sweep, the wall constraint): None follows TORCHSPH_NO_COMPILE;
+# False runs pure torch everywhere (the reference, tested equal to the loops up to rounding).
+COMPILED: Optional[bool] = None
+
+
+def use_compiled() -> bool:
+    """Whether the compiled loops are wanted (:data:`COMPILED`); they run where :func:`load` builds them."""
+    return (not disabled()) if COMPILED is None else bool(COMPILED)
+
+
+@contextmanager
+def compiled_loops(enabled: bool):
+    """Run the enclosed code with the compiled loops on or off (:data:`COMPILED`), then restore."""
+    global COMPILED
+    saved, COMPILED = COMPILED, enabled
+    try:
+        yield
+    finally:
+        COMPILED = saved
 
 
 def load():

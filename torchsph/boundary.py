@@ -17,9 +17,6 @@ from .neighbors import find_neighbors
 from .ops import boundary_volume
 
 EXIT_POLICIES = ("error", "remove")
-# the wall constraint's compiled loop (csrc/walls.c) where it runs; off: the torch passes of
-# keep_out_of_walls, the reference (the golden runs' pinned set-up runs it)
-COMPILED_WALLS = True
 
 
 class ParticleLeftDomain(ValueError):
@@ -210,7 +207,7 @@ def keep_out_of_walls(pos: torch.Tensor, vel: torch.Tensor, nbrs, wall: torch.Te
     that, so up to ``passes`` passes run, until none is left. At rest (the fluid ``1.1 h`` from
     the walls) nothing changes. ``pos``: the positions after the step (walls where they have
     moved to). Returns ``(pos, vel, number of particles corrected)``."""
-    if COMPILED_WALLS:
+    if _native.use_compiled():
         out = _keep_out_compiled(pos, vel, nbrs, wall, domain, min_distance, passes)
         if out is not None:
             return out

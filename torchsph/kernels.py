@@ -19,9 +19,6 @@ from ._checks import check_dim, check_positive
 from ._registry import Registry
 
 KERNELS = Registry("kernel")
-# the compiled pass (csrc/kernels.c) for the kernels that have one, on the CPU where it builds;
-# False: the torch methods everywhere (the reference, the same on every machine)
-COMPILED_KERNELS = True
 
 
 def register_kernel(name: str) -> Callable[[Type["Kernel"]], Type["Kernel"]]:
@@ -91,8 +88,8 @@ class Kernel:
         loop (``compiled_kind``), on the CPU, in float32 or float64 and without an autograd
         graph to keep, one compiled pass over the pairs computes both (equal to the torch
         methods up to rounding, tested); otherwise, or with ``compiled=False`` or
-        :data:`COMPILED_KERNELS` off, the torch methods."""
-        out = self._compiled(r_ij, r) if compiled and COMPILED_KERNELS else None
+        the compiled loops off (:func:`torchsph._native.use_compiled`), the torch methods."""
+        out = self._compiled(r_ij, r) if compiled and _native.use_compiled() else None
         return out if out is not None else (self.W(r), self.grad(r_ij, r))
 
     def _compiled(self, r_ij: torch.Tensor, r: torch.Tensor):

@@ -307,8 +307,9 @@ def _cell_list(pos, radius, batch, domain, receivers=None, *, sub: int = 2, max_
 
 def compiled_available() -> bool:
     """Whether the compiled cell-list loop (backend ``"cell_list_compiled"``) can be used here:
-    a C compiler built it, or a cached build exists. Compiles on the first call (~1 s)."""
-    return _native.load() is not None
+    a C compiler built it, or a cached build exists, and the compiled loops are on
+    (:func:`torchsph._native.use_compiled`). Compiles on the first call (~1 s)."""
+    return _native.use_compiled() and _native.load() is not None
 
 
 def _cell_list_compiled(pos, radius, batch, domain, receivers=None, *, sub: int = 1) -> Neighbors:
@@ -410,7 +411,7 @@ def _cell_keys(coords, ncell, batch, n, device):
 def _warn_fallback_once():
     """Say once per process why the CPU search runs without its compiled loop (unless that was
     asked for with TORCHSPH_NO_COMPILE)."""
-    if _WARNED or _native.disabled():
+    if _WARNED or not _native.use_compiled():
         return
     _WARNED.append(True)
     warnings.warn(

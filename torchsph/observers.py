@@ -8,11 +8,6 @@ refused. :meth:`Simulation.run` is the one run loop that drives them.
 
 from __future__ import annotations
 
-import logging
-import warnings
-
-log = logging.getLogger("torchsph")
-
 HOOKS = ("on_start", "wants_history", "on_step", "on_end")
 
 
@@ -35,12 +30,8 @@ class Observer:
 
 
 def check_observer(obs) -> None:
-    """An observer must implement at least one hook; ``log_step`` is the old name of ``on_step``."""
+    """An observer must implement at least one hook."""
     if not any(callable(getattr(obs, h, None)) for h in HOOKS):
-        if callable(getattr(obs, "log_step", None)):
-            warnings.warn(f"{type(obs).__name__}.log_step is deprecated: name the method on_step "
-                          "(torchsph.observers.Observer)", DeprecationWarning, stacklevel=3)
-            return
         raise ValueError(f"{type(obs).__name__} implements none of {', '.join(HOOKS)}; "
                          "subclass torchsph.Observer and override what it needs")
 
@@ -48,8 +39,6 @@ def check_observer(obs) -> None:
 def notify(observers, hook: str, *args) -> None:
     for obs in list(observers):
         fn = getattr(obs, hook, None)
-        if fn is None and hook == "on_step":
-            fn = getattr(obs, "log_step", None)
         if fn is not None:
             fn(*args)
 

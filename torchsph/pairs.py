@@ -18,11 +18,10 @@ With ``"csr"`` on the CPU, the sums of the IISPH operator (``pressure_accelerati
 ``density_rate``, the diagonal's ``gradient_norms``, the fused ``jacobi_sweep``) and eq. 19's
 ``velocity_gradient_along`` run as one compiled pass over the pairs each
 (``torchsph/csrc/pair_sums.c``, split over ``torch.get_num_threads()`` threads) where the C
-library builds; elsewhere, or with ``TORCHSPH_NO_COMPILE=1``, ``PairSums(..., compiled=False)``
-or ``COMPILED_SUMS = False``, as sparse products (and the Jacobi iteration in torch). Both give
-the same sums up to rounding (tested). The kernel values and gradients that ``PairSums(kernel=
-...)`` computes have their own switch, ``torchsph.kernels.COMPILED_KERNELS``: with both off,
-the results are the same bit for bit on every machine, C compiler or not.
+library builds; elsewhere, or with the compiled loops off (``TORCHSPH_NO_COMPILE=1``, or
+``torchsph._native.compiled_loops(False)``, the one switch for all of them) or
+``PairSums(..., compiled=False)``, as sparse products (and the Jacobi iteration in torch). Both
+give the same sums up to rounding (tested).
 """
 
 from __future__ import annotations
@@ -37,9 +36,6 @@ from . import _native
 from .neighbors import Neighbors
 
 BACKENDS = ("csr", "scatter")
-# the compiled operator sums where they can run (module docstring); False: the sparse products
-# everywhere (with kernels.COMPILED_KERNELS also off, the same bits on every machine)
-COMPILED_SUMS = True
 
 
 def scatter_sum(src: torch.Tensor, index: torch.Tensor, dim_size: int) -> torch.Tensor:
@@ -394,7 +390,7 @@ class PairSums:
         """Whether the compiled passes are wanted for sums of ``inputs``: the ``"csr"`` layout
         with the kernel gradients, compiled sums on, and no autograd graph to keep (the passes
         have no backward, so the sparse products keep the graph)."""
-        if not (COMPILED_SUMS and self.compiled and self.csr is not None and self.gradW is not None):
+        if not (_native.use_compiled() and self.compiled and self.csr is not None and self.gradW is not None):
             return False
         return not (torch.is_grad_enabled() and any(t.requires_grad for t in (*inputs, self.gradW, self.mass)))
 

@@ -15,7 +15,6 @@ from typing import Optional
 import torch
 
 from .io.files import atomic_json, versions
-from .io.progress import Progress  # noqa: F401  (re-exported: the run's progress bar)
 from .io.writers import Checkpointer, FrameRecorder, ProgressBar, RunTotals, StatsWriter
 from .simulation import Simulation
 

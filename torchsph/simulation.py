@@ -223,11 +223,6 @@ class Simulation:
         """``[B]``: the fluid volume at rest density, ``N_f m / rho0`` per scene."""
         return self.buffers.scene["initial_volume"]
 
-    @property
-    def loggers(self) -> list:
-        """Deprecated name of :attr:`observers`."""
-        return self.observers
-
     def particle_types(self) -> torch.Tensor:
         """``[N]`` int8 per particle: ``FLUID`` (0), ``BOUNDARY`` (1, a static wall) or
         ``MOVING_WALL`` (2, a wall with prescribed motion), the convention of the datasets."""

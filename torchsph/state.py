@@ -12,7 +12,6 @@ from ._checks import check_batch, check_field, check_positions
 
 FLUID = 0
 BOUNDARY = 1
-KIND_NAMES = {FLUID: "fluid", BOUNDARY: "boundary"}
 # in output only (Simulation.particle_types, datasets): a wall particle with prescribed motion
 MOVING_WALL = 2
 

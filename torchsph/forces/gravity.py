@@ -9,7 +9,6 @@ import torch
 
 from . import register_force
 
-UP_AXIS_DOC = "the up axis: gravity points along -up"
 
 
 @register_force("gravity")
