@@ -213,11 +213,24 @@ def test_di_step_meets_tolerance():
 
 
 def test_vd_step_meets_tolerance():
+    """The VD residual, recomputed with ops: the solve's source is the divergence of v*, but none
+    for a particle with fewer neighbours than the rule's (fluid and wall, self excluded), so its
+    residual is what the pressure alone changes there: ``r = -dt D(v) + dt D(v*)`` on those rows."""
+    from torchsph.pressure.problem import DIVERGENCE_MIN_NEIGHBORS
+
     sim = dam_state("VD")
     before = sim.state.clone()
     info = sim.step()
     dt = info.dt
-    err = independent_residual(sim, before, lambda rho, rate: -dt * rate)
+    nb = find_neighbors(before.pos, sim.kernel.support)
+    counts = torch.bincount(nb.i, minlength=before.num_particles)
+    left_out = before.fluid & (counts < DIVERGENCE_MIN_NEIGHBORS[2])
+    assert bool(left_out.any())
+    nb = nb.select(before.fluid[nb.i])
+    gw = ops.kernel_gradients(nb, sim.kernel)
+    v_star = before.vel + dt * torch.tensor([0.0, -9.81], dtype=torch.float64) * before.fluid.unsqueeze(1)
+    rate_star = ops.density_rate(nb, before.mass, v_star, gw)
+    err = independent_residual(sim, before, lambda rho, rate: -dt * rate + dt * rate_star * left_out)
     assert err == pytest.approx(info.residual["VD"][0], rel=1e-6)
     assert err <= 1e-4
 

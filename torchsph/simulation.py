@@ -15,6 +15,7 @@ from .boundary import EXIT_POLICIES, ParticleLeftDomain, exit_error, keep_out_of
 from .buffers import Buffers
 from .context import PhaseTimer, StepContext
 from .diagnostics import StepInfo
+from .forces import BodyForce, StepLimited
 from .kernels import get_kernel
 from .neighbors import find_neighbors
 from .observers import check_observer, notify, wants_history
@@ -53,7 +54,7 @@ def _limit(value) -> float:
 
 def _speed_limit(scene) -> float:
     """Ten times a scene's largest plausible speed (see ``Simulation(speed_limit=...)``)."""
-    g = max((abs(x) for f in scene.forces for x in getattr(f, "g", ())), default=0.0)
+    g = max((abs(x) for f in scene.forces if isinstance(f, BodyForce) for x in f.g), default=0.0)
     height = max(u - lo for lo, u in zip(scene.domain.lower, scene.domain.upper))
     v0 = float(scene.fluid_vel.norm(dim=1).max()) if scene.num_fluid else 0.0
     walls = [float(m.velocity_at(scene.boundary_pos[mask], t).norm(dim=1).max()) for mask, m in scene.wall_motions
@@ -291,7 +292,7 @@ class Simulation:
 
     def _force_dt_limit(self, scenes) -> Optional[float]:
         """The smallest explicit stability limit ``max_dt(kernel)`` of the scenes' forces."""
-        limits = [f.max_dt(self.kernel) for s in scenes for f in s.forces if callable(getattr(f, "max_dt", None))]
+        limits = [f.max_dt(self.kernel) for s in scenes for f in s.forces if isinstance(f, StepLimited)]
         limits = [x for x in limits if x is not None]
         return min(limits) if limits else None
 

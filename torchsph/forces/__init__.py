@@ -11,7 +11,26 @@ scene definitions and tested through the registry.
 
 from __future__ import annotations
 
+from typing import Optional, Protocol, Sequence, runtime_checkable
+
 from .._registry import Registry
+
+
+@runtime_checkable
+class BodyForce(Protocol):
+    """A uniform body force: its acceleration ``g`` per axis (m/s^2) sets the free-fall speed a
+    scene's default speed limit allows (``Simulation(speed_limit=...)``)."""
+
+    g: Sequence[float]
+
+
+@runtime_checkable
+class StepLimited(Protocol):
+    """A force with an explicit stability limit on the time step (viscosity: 0.125 h^2 / nu)."""
+
+    def max_dt(self, kernel) -> Optional[float]:
+        ...
+
 
 FORCES = Registry("force")
 register_force = FORCES.register
@@ -28,5 +47,5 @@ from .viscosity import XSPH, LaminarViscosity  # noqa: E402
 from .shifting import ParticleShifting  # noqa: E402
 from .remeshing import Remeshing  # noqa: E402
 
-__all__ = ["Adhesion", "FORCES", "Gravity", "LaminarViscosity", "ParticleShifting", "Remeshing",
+__all__ = ["Adhesion", "BodyForce", "FORCES", "StepLimited", "Gravity", "LaminarViscosity", "ParticleShifting", "Remeshing",
            "ReversePoiseuilleForce", "SurfaceTension", "XSPH", "gravity", "make_force", "register_force"]

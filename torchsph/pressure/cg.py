@@ -73,10 +73,11 @@ def cg(op, rhs, p0, settings: JacobiSettings, *, mask, batch, num_scenes, scale,
             return err_i.new_zeros(B).scatter_reduce(0, batch, err_i, "amax") / scale
         return (err_i.sum().reshape(1) if B == 1 else scatter_sum(err_i, batch, B)) / count
 
-    def errors(y, g, held):
-        """``|r_i|`` as relaxed Jacobi counts it (``r = g / S``): 0 on a held row asking for less."""
+    def errors(y, g):
+        """``|r_i|`` as relaxed Jacobi counts it (``r = g / S``): 0 on a clamped row at ``p = 0``
+        that asks for a negative pressure."""
         r = torch.where(valid, g / torch.where(valid, S, one), zero)
-        return torch.where(held & (r >= 0), zero, r.abs())
+        return torch.where(bound & (y <= 0) & (r > 0), zero, r.abs())
 
     Ss = S * rhs
     y = torch.where(valid, p0 * inv_rho2 / torch.where(valid, S, one), zero)
@@ -93,9 +94,9 @@ def cg(op, rhs, p0, settings: JacobiSettings, *, mask, batch, num_scenes, scale,
     initial = None
     renewed = torch.ones(B, dtype=torch.bool, device=rhs.device)  # the test just after a renewal counts
     while True:
-        err_i = errors(y, g, held)
+        err_i = errors(y, g)
         err = measure(err_i)
-        free_err = measure(torch.where(held, zero, err_i) * (valid & ~held))
+        free_err = measure(torch.where(held, zero, err_i))
         if initial is None:
             initial = err
         if record_history:
@@ -137,7 +138,7 @@ def cg(op, rhs, p0, settings: JacobiSettings, *, mask, batch, num_scenes, scale,
         y = torch.where(bound, y.clamp(min=0.0), y)
         acc, Ky = apply(y)
         g = Ky + Ss
-        err = measure(errors(y, g, bound & (y <= 0)))
+        err = measure(errors(y, g))
     P = S * y
     p = torch.where(valid, P / torch.where(valid, inv_rho2, one), zero)
     return SolveResult(p, acc, SolveInfo(iterations, err, err <= settings.tol, history, initial))

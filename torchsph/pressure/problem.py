@@ -14,6 +14,12 @@ from .iisph import IISPHOperator
 from .solvers import SolveResult, get_solver
 
 
+# Fewer neighbours (fluid and wall, self excluded) than this and a particle's velocity divergence
+# is left out of the VD source: 7 in 2D and 20 in 3D, SPlisHSPlasH DFSPH's rule, against 8 and
+# 26 on a full lattice (about 12.6 and 33.5 in a disordered fluid)
+DIVERGENCE_MIN_NEIGHBORS = {2: 7, 3: 20}
+
+
 class PressureProblem:
     """The pressure part of one step.
 
@@ -35,6 +41,17 @@ class PressureProblem:
         self.op = IISPHOperator(ctx.sums, ctx.rho, ctx.fluid, ctx.dt, v=v_star, wall=wall)
         self.dt, self.rho, self.rho0 = ctx.dt, ctx.rho, ctx.rho0
         self.fluid_col = ctx.fluid_col
+
+    @property
+    def divergence_rows(self) -> torch.Tensor:
+        """``[N]`` 1 where a VD source counts, 0 on the clamped (free-surface) rows with fewer
+        neighbours than ``DIVERGENCE_MIN_NEIGHBORS`` of the dimension."""
+        ctx = self.ctx
+        one = torch.ones_like(self.rho)
+        if ctx.clamp is None:
+            return one
+        few = ctx.nbrs.counts() < DIVERGENCE_MIN_NEIGHBORS[ctx.state.dim]
+        return torch.where(ctx.clamp & few, torch.zeros_like(one), one)
 
     def predicted_density(self, v: torch.Tensor) -> torch.Tensor:
         """``rho_i + dt sum_j m_j (v_i - v_j) . gradW_ij`` on the current neighbourhood."""

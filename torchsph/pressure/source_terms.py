@@ -83,7 +83,9 @@ class VelocityDivergence(_SingleSolve):
 
     @staticmethod
     def rhs(problem, v):
-        return problem.rho - problem.predicted_density(v)
+        # a particle with too few neighbours for its divergence to mean anything (a splash) is
+        # left out of the source, as DFSPH's divergence solve does (docs/solver.md, "Solvers")
+        return (problem.rho - problem.predicted_density(v)) * problem.divergence_rows
 
 
 @register_source_term("VD+PS")
