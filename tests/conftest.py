@@ -31,3 +31,21 @@ def jittered_lattice(n_per_axis, dim, spacing=1.0, jitter=0.1, seed=0, dtype=tor
 
 def pair_set(nbrs):
     return set(zip(nbrs.i.tolist(), nbrs.j.tolist()))
+
+
+def iisph_setup(scene, dt=0.004, wall_model=None):
+    """The IISPH operator of ``scene``'s initial state: ``(state, kernel, pairs, rho, sums, op)``
+    (fluid receivers, rho0 on wall rows, the boundary model ``wall_model``'s wall term)."""
+    from torchsph import find_neighbors, get_kernel, ops
+    from torchsph.boundary_models import get_boundary_model
+    from torchsph.pairs import PairSums
+    from torchsph.pressure import IISPHOperator
+
+    st = scene.initial_state()
+    k = get_kernel("cubic_spline", scene.dim, scene.spacing)
+    nb = find_neighbors(st.pos, k.support)
+    nb = nb.select(st.fluid[nb.i])
+    rho = torch.where(st.fluid, ops.density(nb, st.mass, k), torch.full((st.num_particles,), 1000.0, dtype=torch.float64))
+    sums = PairSums(nb, st.mass, ops.kernel_gradients(nb, k), kernel=k)
+    wall = None if wall_model is None else get_boundary_model(wall_model).wall_coefficient(sums, st.boundary)
+    return st, k, nb, rho, sums, IISPHOperator(sums, rho, st.fluid, dt, wall=wall)

@@ -5,10 +5,9 @@ matrix it applies, the wall pressure it reports, and hydrostatics at the floor."
 import pytest
 import torch
 
-from torchsph import Simulation, find_neighbors, get_kernel, make_scene, ops
+from conftest import iisph_setup
+from torchsph import Simulation, make_scene, ops
 from torchsph.boundary_models import BOUNDARY_MODELS, get_boundary_model
-from torchsph.pairs import PairSums
-from torchsph.pressure import IISPHOperator
 
 # p_b of each model, for a wall neighbour b of fluid particle i (the oracle's statement)
 WALL_PRESSURE = {"akinci": lambda p_i: 0.0 * p_i, "mirror": lambda p_i: p_i}
@@ -19,16 +18,9 @@ def test_every_model_has_an_oracle():
 
 
 def setup(name):
-    scene = make_scene("hydrostatic", dim=2, spacing=0.1, depth=0.4, width=0.4)
-    st = scene.initial_state()
-    k = get_kernel("cubic_spline", 2, scene.spacing)
-    nb = find_neighbors(st.pos, k.support)
-    nb = nb.select(st.fluid[nb.i])
-    rho = torch.where(st.fluid, ops.density(nb, st.mass, k), torch.full((st.num_particles,), 1000.0, dtype=torch.float64))
-    sums = PairSums(nb, st.mass, ops.kernel_gradients(nb, k), kernel=k)
-    model = get_boundary_model(name)
-    op = IISPHOperator(sums, rho, st.fluid, 0.004, wall=model.wall_coefficient(sums, st.boundary))
-    return st, k, nb, rho, sums, model, op
+    st, k, nb, rho, sums, op = iisph_setup(make_scene("hydrostatic", dim=2, spacing=0.1, depth=0.4, width=0.4),
+                                           wall_model=name)
+    return st, k, nb, rho, sums, get_boundary_model(name), op
 
 
 @pytest.mark.parametrize("name", sorted(BOUNDARY_MODELS))

@@ -140,13 +140,10 @@ def test_jacobi_settings_validation(kwargs, match):
 
 
 def operator_setup(dt=0.004):
+    from conftest import iisph_setup
+
     scene = make_scene("hydrostatic", dim=2, spacing=0.1, depth=0.4, width=0.4)
-    st = scene.initial_state()
-    k = get_kernel("cubic_spline", 2, scene.spacing)
-    nb = find_neighbors(st.pos, k.support)
-    nb = nb.select(st.fluid[nb.i])
-    rho = torch.where(st.fluid, ops.density(nb, st.mass, k), torch.full((st.num_particles,), 1000.0, dtype=torch.float64))
-    op = IISPHOperator(PairSums(nb, st.mass, ops.kernel_gradients(nb, k)), rho, st.fluid, dt)
+    st, k, nb, rho, _, op = iisph_setup(scene, dt)
     return scene, st, k, nb, rho, op
 
 
