@@ -23,6 +23,7 @@ Record anew only for a change that is meant to change results, and say so in the
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import tempfile
@@ -34,8 +35,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 GOLDEN = os.path.join(HERE, "golden")
 
 # statistics compared per step (timings and versions are not results)
-_INFO_FIELDS = ("t", "dt", "density_error_avg", "density_max", "volume_ratio", "ekin", "vmax", "num_fluid",
-                "neighbors_mean", "neighbors_max")
+_INFO_FIELDS = ("t", "dt", "density_error_avg", "density_max", "volume_ratio", "density_deficit_avg",
+                "volume_ratio_full", "ekin", "vmax", "num_fluid", "neighbors_mean", "neighbors_max")
 
 
 def _sim_case(scenes, source, steps, **kw):
@@ -50,6 +51,7 @@ def _sim_case(scenes, source, steps, **kw):
         for solve, its in info.iterations.items():
             out.setdefault(f"iterations_{solve}", []).append(np.asarray(its))
             out.setdefault(f"residual_{solve}", []).append(np.asarray(info.residual[solve]))
+            out.setdefault(f"converged_{solve}", []).append(np.asarray(info.converged[solve]))
     res = {k: np.stack(v) for k, v in out.items()}
     st = sim.state
     for name in ("pos", "vel", "rho", "p", "mass", "batch"):
@@ -250,10 +252,17 @@ def _compare_json(a, b, where, problems, rtol):
             return
         for n, (x, y) in enumerate(zip(a, b)):
             _compare_json(x, y, f"{where}[{n}]", problems, rtol)
-    elif isinstance(b, float) and isinstance(a, (int, float)) and not isinstance(a, bool):
-        if not abs(a - b) <= rtol * abs(b) + ATOL_RELATIVE_ERROR * (abs(b) < 1):
+    elif isinstance(b, bool) or isinstance(a, bool) or not isinstance(b, (int, float)):
+        if type(a) is not type(b) or a != b:
             problems.append(f"{where}: {a!r} against {b!r}")
-    elif a != b:
+    elif isinstance(a, (int, float)):
+        if math.isnan(b) or math.isnan(a) or math.isinf(b) or math.isinf(a):
+            same = (math.isnan(a) and math.isnan(b)) or a == b
+        else:
+            same = abs(a - b) <= rtol * abs(b) + ATOL_RELATIVE_ERROR * (abs(b) < 1)
+        if not same:
+            problems.append(f"{where}: {a!r} against {b!r}")
+    else:
         problems.append(f"{where}: {a!r} against {b!r}")
 
 
@@ -275,16 +284,19 @@ def compare(got, want, mode, case=None):
             problems.append(f"{key}: shape or dtype {a.shape} {a.dtype} against {b.shape} {b.dtype}")
             continue
         if mode == "bitwise":
-            same = np.array_equal(a, b, equal_nan=a.dtype.kind in "fc")
+            # the bytes: -0.0 and 0.0 differ, a NaN equals only the same NaN
+            same = a.tobytes() == b.tobytes() if a.dtype.kind in "fc" else np.array_equal(a, b)
             if not same:
                 gap = np.nanmax(np.abs(a - b)) if a.dtype.kind in "fc" else "text"
                 problems.append(f"{key} differs (max {gap})")
             continue
         if a.dtype.kind in "fc":
-            if not np.array_equal(np.isnan(a), np.isnan(b)):
-                problems.append(f"{key}: NaN in other places")
+            if not np.array_equal(np.isnan(a), np.isnan(b)) or not np.array_equal(np.isposinf(a), np.isposinf(b)) \
+                    or not np.array_equal(np.isneginf(a), np.isneginf(b)):
+                problems.append(f"{key}: NaN or Inf in other places")
                 continue
-            a, b = np.nan_to_num(a), np.nan_to_num(b)
+            finite = np.isfinite(b)
+            a, b = np.where(finite, a, 0), np.where(finite, b, 0)
             scale = float(np.abs(b).max()) if b.size else 0.0
             stat = key.split("::")[-1]
             if stat in NEIGHBOR_STATS:

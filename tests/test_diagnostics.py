@@ -23,7 +23,9 @@ def _C(st, spacing, dim):
 def test_full_neighbourhood_is_the_inside_of_the_fluid(dim):
     scene = make_scene("hydrostatic", dim=dim, spacing=0.1, depth=0.6, width=0.6)
     st = scene.initial_state()
-    full = full_neighborhood(_C(st, 0.1, dim), 1000.0, 0.1, st.fluid)
+    k = get_kernel("cubic_spline", dim, 0.1)
+    counts = torch.bincount(find_neighbors(st.pos, k.support).i, minlength=st.num_particles)
+    full = full_neighborhood(_C(st, 0.1, dim), 1000.0, 0.1, st.fluid, counts, 7 if dim == 2 else 20)
     y = st.pos[:, 1]
     top = float(y[st.fluid].max())
     # the top row (free surface) is not full; rows two spacings below it and the rows on the walls are
@@ -31,6 +33,10 @@ def test_full_neighbourhood_is_the_inside_of_the_fluid(dim):
     assert bool(full[st.fluid & (y < top - 0.15)].all())
     assert not bool(full[st.boundary].any())
     assert 0 < FULL_NEIGHBORHOOD < 0.45
+    # a particle alone has no colour gradient but no neighbourhood either
+    alone = torch.zeros(st.num_particles, dtype=torch.bool)
+    alone[int(st.fluid.nonzero()[0])] = True
+    assert not bool(full_neighborhood(torch.zeros_like(st.pos), 1000.0, 0.1, alone, torch.zeros_like(counts), 7).any())
 
 
 def spreading(v0=2.0, n=16, h=0.05):

@@ -128,3 +128,12 @@ def test_compare_rejects_unknown_modes_and_counts_text_numbers():
     assert not golden_cases.compare({"s": np.array('{"x": 1.00000000000001, "n": 3}')}, a, "tolerance")
     assert golden_cases.compare({"s": np.array('{"x": 1.0001, "n": 3}')}, a, "tolerance")
     assert golden_cases.compare({"s": np.array('{"x": 1.0, "n": 4}')}, a, "tolerance")
+    assert golden_cases.compare({"s": np.array('{"x": true, "n": 3}')}, a, "tolerance")
+    nan = {"s": np.array('{"x": NaN}')}
+    assert not golden_cases.compare(nan, nan, "tolerance")
+    # an infinity does not become the scale that lets every other difference through
+    inf = {"v": np.array([np.inf, 1.0])}
+    assert golden_cases.compare({"v": np.array([np.inf, 1.1])}, inf, "tolerance")
+    assert golden_cases.compare({"v": np.array([-np.inf, 1.0])}, inf, "tolerance")
+    # bitwise means the bytes
+    assert golden_cases.compare({"v": np.array([-0.0])}, {"v": np.array([0.0])}, "bitwise")

@@ -68,10 +68,12 @@ class StepInfo:
 FULL_NEIGHBORHOOD = 0.25
 
 
-def full_neighborhood(C, rho0: float, spacing: float, fluid):
-    """``[N]`` bool: fluid particles whose neighbourhood is full (:data:`FULL_NEIGHBORHOOD`),
-    from ``C_i = sum_j m_j gradW_ij`` (:attr:`torchsph.pairs.PairSums.C`)."""
-    return fluid & (C.norm(dim=1) * (spacing / rho0) < FULL_NEIGHBORHOOD)
+def full_neighborhood(C, rho0: float, spacing: float, fluid, counts, min_count: int):
+    """``[N]`` bool: fluid particles whose neighbourhood is full: the colour gradient from
+    ``C_i = sum_j m_j gradW_ij`` (:attr:`torchsph.pairs.PairSums.C`) below
+    :data:`FULL_NEIGHBORHOOD`, and at least ``min_count`` neighbours (``counts [N]``; a particle
+    alone has ``C = 0`` too)."""
+    return fluid & (counts >= min_count) & (C.norm(dim=1) * (spacing / rho0) < FULL_NEIGHBORHOOD)
 
 
 def density_stats(state, rho, rho0: float, initial_volume, num_scenes: int, full=None):

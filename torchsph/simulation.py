@@ -22,6 +22,7 @@ from .observers import check_observer, notify, wants_history
 from .ops import scatter_sum
 from .pairs import BACKENDS, PairSums
 from .pressure import PressureProblem, SolverConfig, get_source_term
+from .pressure.problem import DIVERGENCE_MIN_NEIGHBORS
 from .scenes import Scene, make_scene
 from .state import MOVING_WALL, ParticleState
 
@@ -559,7 +560,8 @@ class Simulation:
     def _statistics(self, ctx, nbrs, update, ms) -> StepInfo:
         """Statistics apart from the phases: the density and neighbours of the step's start,
         the kinematics of its end."""
-        full = diagnostics.full_neighborhood(ctx.sums.C, self.rho0, self.spacing, ctx.fluid)
+        full = diagnostics.full_neighborhood(ctx.sums.C, self.rho0, self.spacing, ctx.fluid, nbrs.counts(),
+                                             DIVERGENCE_MIN_NEIGHBORS[self.dim])
         start = diagnostics.density_stats(ctx.state, ctx.rho, self.rho0, self.initial_volume, self.num_scenes, full)
         start = start + diagnostics.neighbor_stats(ctx.state, nbrs, self.num_scenes)
         return diagnostics.step_info(self.state, self.num_scenes, step=self.step_count, t=self.t, dt=ctx.dt,

@@ -21,9 +21,11 @@ which is symmetric to first order only; the solve still meets the same residual 
 The solve works on the Jacobi-scaled system (``y = sqrt(K_ii) P``: unit diagonal, the same
 bounds). It holds the clamped rows at ``p = 0`` (the active set, first those the start value
 has at 0 with a residual asking for less) and runs conjugate gradients on the other rows; when a
-scene's free rows meet the tolerance, its active set is renewed from the optimality conditions
-(rows at ``p < 0`` join, held rows asking for a positive pressure leave), the pressures are
-clamped and the gradient is made fresh. A scene stops when the whole residual test passes right
+scene's free rows meet the tolerance, its pressures are clamped, the gradient is made fresh and
+the active set is renewed from the optimality conditions (the clamped rows at ``p = 0`` whose
+residual asks for less are held, the others are free). The active set of this matrix (not an
+M-matrix) can cycle; a scene that reaches ``max_iter`` returns the best feasible iterate a
+renewal made, measured afresh. A scene stops when the whole residual test passes right
 after such a renewal, so the pressure returned is feasible and its residual is the one reported.
 Each iteration is one application of the operator (a renewal one more); the acceleration of
 the iterate is carried along, so the momentum update costs no pass. ``SolveInfo.iterations``
@@ -93,10 +95,20 @@ def cg(op, rhs, p0, settings: JacobiSettings, *, mask, batch, num_scenes, scale,
     history = [] if record_history else None
     initial = None
     renewed = torch.ones(B, dtype=torch.bool, device=rhs.device)  # the test just after a renewal counts
+    # the active set of a matrix that is not an M-matrix can cycle: the best feasible iterate a
+    # renewal made is kept, and returned by a scene that reaches max_iter above it
+    best_err = torch.full((B,), torch.inf, dtype=rhs.dtype, device=rhs.device)
+    best_y, best_acc = y, acc
     while True:
         err_i = errors(y, g)
         err = measure(err_i)
         free_err = measure(torch.where(held, zero, err_i))
+        better = renewed & (err < best_err)
+        if bool(better.any()):
+            rows = per_row(better) if B > 1 else better.expand_as(y)
+            best_y = torch.where(rows, y, best_y)
+            best_acc = torch.where(rows.unsqueeze(1), acc, best_acc)
+            best_err = torch.where(better, err, best_err)
         if initial is None:
             initial = err
         if record_history:
@@ -117,9 +129,9 @@ def cg(op, rhs, p0, settings: JacobiSettings, *, mask, batch, num_scenes, scale,
             direction = torch.where(rows, -free_g, direction)
             gg = torch.where(renew, dot(free_g, free_g), gg)
             iterations += renew.long()  # the other scenes wait for this application
-            renewed = renew
+            renewed = renew | (renewed & ~active)  # a scene that stopped keeps its renewed state
             continue
-        renewed = torch.zeros_like(renewed)
+        renewed = renewed & ~active  # a scene that stopped keeps its renewed state
         acc_d, Kd = apply(direction)
         dKd = dot(direction, Kd)
         alpha = torch.where(active & (dKd > 0), gg / torch.where(dKd > 0, dKd, torch.ones_like(dKd)),
@@ -134,11 +146,20 @@ def cg(op, rhs, p0, settings: JacobiSettings, *, mask, batch, num_scenes, scale,
         direction = -free_g + per_row(beta) * direction
         gg = gg_new
         iterations += active.long()
-    if bool((bound & (y < 0)).any()):  # stopped at max_iter between renewals: return a feasible p
-        y = torch.where(bound, y.clamp(min=0.0), y)
+    stale = ~renewed  # scenes stopped at max_iter between renewals: a feasible p, measured afresh
+    if bool(stale.any()):
+        rows = per_row(stale) if B > 1 else stale.expand_as(y)
+        y = torch.where(rows & bound, y.clamp(min=0.0), y)
         acc, Ky = apply(y)
         g = Ky + Ss
         err = measure(errors(y, g))
+        iterations += stale.long()
+        worse = stale & (best_err < err)
+        if bool(worse.any()):
+            rows = per_row(worse) if B > 1 else worse.expand_as(y)
+            y = torch.where(rows, best_y, y)
+            acc = torch.where(rows.unsqueeze(1), best_acc, acc)
+            err = torch.where(worse, best_err, err)
     P = S * y
     p = torch.where(valid, P / torch.where(valid, inv_rho2, one), zero)
     return SolveResult(p, acc, SolveInfo(iterations, err, err <= settings.tol, history, initial))
