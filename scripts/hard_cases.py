@@ -18,6 +18,7 @@ Cases (2D unless named 3D):
 Every case runs with exits removed (``on_exit="remove"``), so that a run goes on after a particle
 leaves and the lost ones are counted. Measured per case: particles lost, NaN, the largest speed
 against the free-fall bound ``sqrt(v0^2 + 2 g H)``, the largest volume drift ``|1 - V/V0|``, the
+largest expansion (``volume_ratio_full - 1``: under-density where the neighbourhood is full), the
 largest energy (kinetic plus potential above the floor) against the initial one, iterations per
 step, unconverged solves, retried steps and wall corrections. A case passes when the run
 finishes with no particle lost and no NaN; it is flagged where the volume drifts by 3 % or more
@@ -184,6 +185,7 @@ class Metrics(Observer):
         self.bound = bounds
         self.vmax = [0.0] * self.B
         self.drift = [0.0] * self.B
+        self.expansion = [0.0] * self.B  # largest volume_ratio_full - 1: spreading apart
         self.emax = [1.0] * self.B
         self.steps = self.unconverged = self.retried = self.corrected = 0
         self.iterations = {}
@@ -203,6 +205,8 @@ class Metrics(Observer):
         for k in range(self.B):
             self.vmax[k] = max(self.vmax[k], info.vmax[k])
             self.drift[k] = max(self.drift[k], abs(1.0 - info.volume_ratio[k]))
+            if info.volume_ratio_full:
+                self.expansion[k] = max(self.expansion[k], info.volume_ratio_full[k] - 1.0)
             if self.e0[k] > 0:
                 self.emax[k] = max(self.emax[k], e[k] / self.e0[k])
         for name, its in info.iterations.items():
@@ -218,6 +222,7 @@ class Metrics(Observer):
         nan = not bool(torch.isfinite(st.pos[f]).all() & torch.isfinite(st.vel[f]).all())
         r = dict(particles=self.n0[k], lost=lost, nan=nan, vmax=self.vmax[k], vmax_bound=self.bound[k],
                  speed_ratio=self.vmax[k] / self.bound[k], volume_drift=self.drift[k],
+                 expansion=self.expansion[k],
                  energy_max=None if driven else self.emax[k],
                  iterations={n: v / max(self.steps, 1) for n, v in self.iterations.items()},
                  unconverged=self.unconverged, retried_steps=self.retried, wall_corrections=self.corrected,
@@ -273,16 +278,17 @@ def _fmt(r):
     energy = "driven" if r["energy_max"] is None else f"{100 * (r['energy_max'] - 1):+.2f} %"
     status = "" if r["finished"] else " (stopped)"
     flags = f" ({', '.join(r['flags'])})" if r.get("flags") else ""
+    expansion = f"{100 * r['expansion']:.2f} %" if "expansion" in r else "-"
     return (f"{r['lost']} | {'yes' if r['nan'] else 'no'} | {r['speed_ratio']:.2f} | {100 * r['volume_drift']:.2f} % | "
-            f"{energy} | {its} | {r['unconverged']} | {r['retried_steps']} | "
+            f"{expansion} | {energy} | {its} | {r['unconverged']} | {r['retried_steps']} | "
             f"{'pass' if r['passed'] else '**fail**'}{status}{flags}")
 
 
 def table(results, label) -> str:
     runs = results.get(label, {})
     lines = [f"Settings: `{label}`; {results.get('_meta', {}).get(label, '')}", "",
-             "| case | source | lost | NaN | v_max / free fall | volume drift | E_max / E_0 - 1 | iterations | "
-             "unconverged | retried | result |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| case | source | lost | NaN | v_max / free fall | volume drift | expansion | E_max / E_0 - 1 | "
+             "iterations | unconverged | retried | result |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, per_source in runs.items():
         if name in ("largest_stable_cfl", "ladder"):
             continue
