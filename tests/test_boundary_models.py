@@ -89,3 +89,14 @@ def test_mirrored_walls_take_the_overpressure_off_the_floor_layer():
 def test_unknown_boundary_model_is_a_one_line_error():
     with pytest.raises(ValueError, match="unknown boundary model 'ghost'.*akinci.*mirror"):
         Simulation(make_scene("hydrostatic", spacing=0.1, depth=0.3, width=0.3), boundary_model="ghost")
+
+
+def test_the_command_line_picks_the_model_and_the_summary_says_which(tmp_path):
+    import json
+
+    from torchsph.cli import main
+
+    out = tmp_path / "run"
+    assert main(["run", "hydrostatic", "--source", "DI", "--spacing", "0.1", "--t-end", "0.02", "--boundary-model",
+                 "mirror", "--out", str(out), "--quiet", "--no-tensorboard"]) == 0
+    assert json.loads((out / "summary.json").read_text())["boundary_model"] == "mirror"

@@ -12,6 +12,7 @@ import sys
 import torch
 
 from ._checks import check_device
+from .boundary_models import BOUNDARY_MODELS
 
 
 def _parse_sets(items):
@@ -51,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--set", action="append", metavar="KEY=VALUE",
                      help="scene parameter (see `torchsph scenes`), or solver.FIELD for a solver setting "
                           "(e.g. solver.tol_di=1e-4); repeatable")
+    run.add_argument("--boundary-model", default="akinci", choices=sorted(BOUNDARY_MODELS),
+                     help="the pressure a wall sample carries: akinci (p_b = 0, default) or mirror (p_b = p_i); "
+                          "docs/solver.md")
     run.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
     run.add_argument("--dtype", default="float64", choices=["float32", "float64"])
     run.add_argument("--frame-dt", type=float,
@@ -257,7 +261,7 @@ def main(argv=None) -> int:
             prepare_run_folder(args.out, args.overwrite)
         sim = Simulation(scene, source=args.source, dt=args.dt, cfl=args.cfl, dt_max=args.dt_max,
                          device=args.device, dtype=getattr(torch, args.dtype), solver=solver,
-                         neighbor_backend=args.neighbor_backend)
+                         neighbor_backend=args.neighbor_backend, boundary_model=args.boundary_model)
         if resume is not None:
             sim.load_state_dict(resume["sim"])
         print(f"{scene.describe()}; source {args.source}; output in {os.path.abspath(args.out)}", file=sys.stderr)

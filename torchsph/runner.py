@@ -111,7 +111,7 @@ def run_to_directory(
             spacing=scene.spacing,
             dt=sim.fixed_dt,
             cfl=sim.cfl,
-            solver=dict(vars(sim.config)),
+            solver=dict(vars(sim.config)), boundary_model=sim.walls.name,
             wall_s=wall,
             ms_per_step={k: v / max(steps, 1) for k, v in totals.ms.items()},
             ms_per_pressure_solve=totals.ms.get("pressure", 0.0) / max(steps * len(totals.iterations), 1),
