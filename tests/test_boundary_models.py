@@ -78,12 +78,20 @@ def _floor_layer_ratio(model, source="VD+PS", t_end=1.5):
 @pytest.mark.slow
 def test_mirrored_walls_take_the_overpressure_off_the_floor_layer():
     """With p_b = 0 the floor layer carries about 1.6 times the hydrostatic pressure (DI and
-    VD+PS); mirrored, within 10 % of it with DI (measured 1.04). (VD+PS's VD pressure with
-    mirrored walls reads 1.56: docs/solver.md, "Boundary models".)"""
-    akinci, mirror = _floor_layer_ratio("akinci", "DI"), _floor_layer_ratio("mirror", "DI")
-    assert 1.3 < akinci < 1.8
-    assert abs(mirror - 1.0) < 0.1
-    assert 1.3 < _floor_layer_ratio("akinci") < 1.8
+    VD+PS); mirrored, within 10 % of it (measured 1.04 and 1.05)."""
+    for source in ("DI", "VD+PS"):
+        akinci, mirror = _floor_layer_ratio("akinci", source), _floor_layer_ratio("mirror", source)
+        assert 1.3 < akinci < 1.8 and abs(mirror - 1.0) < 0.1, (source, akinci, mirror)
+
+
+def test_conjugate_gradients_refuse_an_unsymmetric_wall_term():
+    """The mirrored wall term breaks the operator's symmetry: unasked, the solves take relaxed
+    Jacobi; asked for conjugate gradients, the simulation says why not."""
+    scene = make_scene("hydrostatic", spacing=0.1, depth=0.3, width=0.3)
+    info = Simulation(scene, source="VD+PS", boundary_model="mirror").step()
+    assert info.converged["VD"][0]
+    with pytest.raises(ValueError, match="solver 'cg' needs a symmetric pressure operator.*use solver 'jacobi'"):
+        Simulation(scene, source="VD+PS", boundary_model="mirror", solver={"solver_vd": "cg"}).step()
 
 
 def test_unknown_boundary_model_is_a_one_line_error():

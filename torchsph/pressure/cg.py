@@ -14,9 +14,10 @@ mass. So ``K = -dt^2 D D^T`` (in ``P``) is symmetric positive semi-definite, and
 with ``p >= 0`` on the clamped rows is the minimisation of ``P.K P / 2 + s.P`` over
 ``P >= 0`` there. Its gradient ``K P + s`` is the residual ``s - A p`` that relaxed Jacobi
 measures, and its optimality conditions are the clamp rule of relaxed Jacobi: ``r_i = 0`` on
-free rows, ``r_i >= 0`` on a clamped row at ``p_i = 0``. (A boundary model with a wall term
-keeps the symmetry: the term is ``c_i . C_i`` on the diagonal and ``m_j c_j . gradW_ij`` off it,
-which is symmetric to first order only; the solve still meets the same residual test.)
+free rows, ``r_i >= 0`` on a clamped row at ``p_i = 0``. (A boundary model with a wall term, pressure mirroring, breaks the symmetry: its term is
+``c_i . C_i`` on the diagonal and ``m_j c_j . gradW_ij`` off it. Conjugate gradients then meet
+the residual test on a pressure the tolerance leaves undetermined, so the solves refuse them
+with such a model and default to relaxed Jacobi, ``PressureProblem.method``.)
 
 The solve works on the Jacobi-scaled system (``y = sqrt(K_ii) P``: unit diagonal, the same
 bounds). It holds the clamped rows at ``p = 0`` (the active set, first those the start value

@@ -25,7 +25,7 @@ class SolveSpec:
     jacobi: JacobiSettings  # tolerance, relaxation, iteration bounds, residual norm
     warm: float  # start from warm * (this solve's pressure of the previous step)
     warm_dense: Optional[float] = None  # warm factor of particles at or above rest density (None: warm)
-    solver: str = "jacobi"  # the iterative method, a name of torchsph.pressure.SOLVERS
+    solver: Optional[str] = None  # the iterative method named in the settings (None: the default)
 
 
 @dataclass(frozen=True)
@@ -117,8 +117,9 @@ class SolverConfig:
         jacobi = JacobiSettings(tol=getattr(self, f"tol_{key}"), omega=self.omega, min_iter=self.min_iter,
                                 max_iter=self.max_iter, norm=self.residual, accel=self.accel if accel is None else accel,
                                 chebyshev_rho=self.chebyshev_rho)
-        solver = getattr(self, f"solver_{key}") or self.solver or DEFAULT_SOLVERS[solve]
-        check_choice("pressure solver", solver, SOLVERS)
+        solver = getattr(self, f"solver_{key}") or self.solver
+        if solver is not None:
+            check_choice("pressure solver", solver, SOLVERS)
         return SolveSpec(solve, jacobi, getattr(self, f"warm_{key}"),
                          self.warm_vd_dense if solve == "VD" else None, solver)
 

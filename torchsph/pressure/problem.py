@@ -11,6 +11,7 @@ from ..context import PhaseTimer, StepContext
 from ..ops import scene_mean
 from .config import SolverConfig
 from .iisph import IISPHOperator
+from .config import DEFAULT_SOLVERS
 from .solvers import SolveResult, get_solver
 
 
@@ -53,6 +54,18 @@ class PressureProblem:
         few = ctx.nbrs.counts() < DIVERGENCE_MIN_NEIGHBORS[ctx.state.dim]
         return torch.where(ctx.clamp & few, torch.zeros_like(one), one)
 
+    def method(self, name: str, asked) -> str:
+        """The iterative method of solve ``name``: the one the settings name, else
+        ``DEFAULT_SOLVERS``; conjugate gradients need the operator's symmetry, which a boundary
+        model's wall term breaks (the solve then stops on a pressure the system leaves undetermined
+        to the tolerance), so with one the default is relaxed Jacobi."""
+        if self.op.wall is not None:
+            if asked == "cg":
+                raise ValueError("solver 'cg' needs a symmetric pressure operator, and the boundary model's wall term "
+                                 "makes it unsymmetric; use solver 'jacobi' with this boundary model")
+            return asked or "jacobi"
+        return asked or DEFAULT_SOLVERS[name]
+
     def predicted_density(self, v: torch.Tensor) -> torch.Tensor:
         """``rho_i + dt sum_j m_j (v_i - v_j) . gradW_ij`` on the current neighbourhood."""
         return self.rho + self.dt * self.op.density_rate(v)
@@ -81,7 +94,7 @@ class PressureProblem:
                 # compressed particles (interior, not splashes) keep more of their pressure
                 factor = torch.where(self.rho >= self.rho0, spec.warm_dense, factor)
             p0 = factor * prev
-        result = get_solver(spec.solver)(
+        result = get_solver(self.method(name, spec.solver))(
             self.op, rhs, p0, spec.jacobi, mask=fluid, batch=b, num_scenes=ctx.num_scenes, scale=self.rho0,
             clamp=ctx.clamp, record_history=self.record_history,
         )
