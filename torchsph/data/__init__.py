@@ -19,7 +19,8 @@ from .dataset import TrajectoryDataset
 from .families import FAMILIES, Family, register_family
 from .formats import FORMAT_REGISTRY, FORMATS, TYPES, Format, get_format
 from .generation import assemble, generate
-from .manifest import Manifest, load_shard, manifest_path, merge_manifests, shard_path
+from .manifest import Manifest, merge_manifests
+from .paths import load_shard, manifest_path, shard_path
 from .stats import moments, statistics, statistics_from_moments
 
 __all__ = [

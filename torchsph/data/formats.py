@@ -15,7 +15,7 @@ import numpy as np
 from .._registry import Registry
 
 from ..io.files import atomic_npz, atomic_text
-from .manifest import load_shard, shard_path
+from .paths import load_shard, shard_path
 
 Trajectories = List[Tuple[np.ndarray, np.ndarray]]  # [(positions [T, N, d], particle types [N])]
 

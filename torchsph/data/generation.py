@@ -21,7 +21,8 @@ from .config import SPLITS, GenerateConfig, trajectory_rng
 from ..io.progress import Progress
 from .families import FAMILIES
 from .formats import get_format, write_force_file
-from .manifest import Manifest, load_shard, merge_manifests, shard_path
+from .manifest import Manifest, merge_manifests
+from .paths import load_shard, shard_path
 from .stats import moments, statistics_from_moments
 
 

@@ -11,28 +11,12 @@ import json
 import os
 from typing import TYPE_CHECKING
 
-import numpy as np
 
 from ..io.files import atomic_json, versions
+from .paths import load_shard, manifest_path, shard_path  # noqa: F401  (the layout, re-exported)
 
 if TYPE_CHECKING:
     from .config import GenerateConfig
-
-
-def shard_path(out: str, split: str, index: int) -> str:
-    """The native shard of trajectory ``index`` of ``split``."""
-    return os.path.join(out, "shards", split, f"{index:05d}.npz")
-
-
-def manifest_path(out: str, rank: int) -> str:
-    """The manifest of ``rank``."""
-    return os.path.join(out, f"manifest_rank{rank}.json")
-
-
-def load_shard(path: str) -> dict:
-    """The arrays of a shard."""
-    with np.load(path) as z:
-        return {k: z[k] for k in z.files}
 
 
 class Manifest:
