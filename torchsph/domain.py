@@ -96,3 +96,12 @@ def outside_box(x: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, perio
     if any(periodic):
         out = out & ~torch.tensor(tuple(periodic), dtype=torch.bool, device=x.device)
     return out.any(dim=-1)
+
+
+def cell_centred_nodes(lower: Sequence[float], steps: Sequence[float], counts: Sequence[int], *,
+                       dtype=torch.float64, device=None) -> torch.Tensor:
+    """The cell-centred lattice of a box: node ``k`` at ``lower + steps * (k + 1/2)`` per axis,
+    ``counts`` nodes per axis, row-major ``[prod(counts), d]`` (the scenes' fluid lattice and
+    the remeshing lattice)."""
+    axes = [lo + s * (torch.arange(int(n), dtype=dtype, device=device) + 0.5) for lo, s, n in zip(lower, steps, counts)]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, len(axes))

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..domain import cell_centred_nodes
 from . import register_force
 
 
@@ -92,12 +93,9 @@ class Remeshing:
 
 
 def _lattice(lower, steps, counts, like: torch.Tensor) -> torch.Tensor:
-    """The box's cell-centred lattice, node ``k`` at ``lower + steps * (k + 1/2)`` per axis: the
-    one ``scenes.geometry.lattice`` builds, here with a step per axis, since forces sit below
-    scenes in the layers (docs/architecture.md) and cannot import it."""
-    axes = [lo + s * (torch.arange(n, dtype=like.dtype, device=like.device) + 0.5)
-            for lo, s, n in zip(lower, steps, counts)]
-    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
+    """The box's cell-centred lattice (:func:`torchsph.domain.cell_centred_nodes`, the one the
+    scenes' fluid sits on), with a step per axis."""
+    return cell_centred_nodes(lower, steps, counts, dtype=like.dtype, device=like.device)
 
 
 def _to_nodes(x: torch.Tensor, v: torch.Tensor, lower, steps, counts) -> torch.Tensor:

@@ -7,6 +7,7 @@ from typing import Sequence
 import torch
 
 from .._checks import check_positive
+from ..domain import cell_centred_nodes
 
 
 def lattice(lower: Sequence[float], upper: Sequence[float], spacing: float, *, dtype=torch.float64, device=None):
@@ -19,16 +20,15 @@ def lattice(lower: Sequence[float], upper: Sequence[float], spacing: float, *, d
     spacing = check_positive("spacing", spacing)
     if len(lower) != len(upper) or len(lower) not in (2, 3):
         raise ValueError(f"lower and upper must both have 2 or 3 entries, got {list(lower)} and {list(upper)}")
-    axes = []
+    counts = []
     for lo, hi in zip(lower, upper):
         if hi < lo:
             raise ValueError(f"upper {list(upper)} must not be below lower {list(lower)}")
         count = int(round((hi - lo) / spacing + 1e-9))
-        count = count if lo + spacing * (count - 0.5) <= hi + 1e-9 * spacing else count - 1
-        axes.append(lo + spacing * (torch.arange(max(count, 0), dtype=dtype, device=device) + 0.5))
-    if any(a.numel() == 0 for a in axes):
+        counts.append(max(count if lo + spacing * (count - 0.5) <= hi + 1e-9 * spacing else count - 1, 0))
+    if any(c == 0 for c in counts):
         return torch.empty((0, len(lower)), dtype=dtype, device=device)
-    return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, len(lower))
+    return cell_centred_nodes(lower, [spacing] * len(lower), counts, dtype=dtype, device=device)
 
 
 def box_walls(lower: Sequence[float], upper: Sequence[float], spacing: float, *, open_faces=(), dtype=torch.float64):
