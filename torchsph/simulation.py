@@ -179,7 +179,9 @@ class Simulation:
             [_limit(speed_limit) if speed_limit is not None else _speed_limit(s) for s in scenes],
             dtype=dtype, device=self.device)
         self.observers: List[object] = []  # see torchsph.observers; attach with add_observer
-        self.record_history = False  # record the residual of every iteration in the next step
+        # whether this step records the residual of every iteration: the one setting is
+        # SolverConfig.record_history, or an observer that wants the step's history
+        self._record_history = False
         self.t = 0.0
         self.step_count = 0
 
@@ -350,7 +352,7 @@ class Simulation:
         """The step itself, following the algorithm's phases: ``(StepInfo, SolveInfo per solve)``."""
         timer = PhaseTimer(self.device)
         t_start = time.perf_counter()
-        self.record_history = self.config.record_history or wants_history(self.observers, self.step_count + 1)
+        self._record_history = self.config.record_history or wants_history(self.observers, self.step_count + 1)
         if self._motions:
             self._move_walls(dt, positions=False)
         with timer("neighbors"):
@@ -363,7 +365,7 @@ class Simulation:
         with timer("forces"):
             v_star = self.state.vel + dt * self._nonpressure(ctx)
         with timer("pressure"):
-            problem = PressureProblem(ctx, v_star, self.config, self.buffers.warm, timer, self.record_history)
+            problem = PressureProblem(ctx, v_star, self.config, self.buffers.warm, timer, self._record_history)
             update = self.source.advance(problem)
         with timer("integrate"):
             self._integrate(update, rho, dt, nbrs, ctx)
@@ -566,7 +568,7 @@ class Simulation:
         start = start + diagnostics.neighbor_stats(ctx.state, nbrs, self.num_scenes)
         return diagnostics.step_info(self.state, self.num_scenes, step=self.step_count, t=self.t, dt=ctx.dt,
                                      infos=update.infos, start_stats=start, ms=ms, spacing=self.spacing,
-                                     history=self.record_history)
+                                     history=self._record_history)
 
     # ------------------------------------------------------------------------------ running
     def run(self, t_end: float, callback: Optional[Callable[[StepInfo], None]] = None, *,
