@@ -76,13 +76,13 @@ def full_neighborhood(C, rho0: float, spacing: float, fluid, counts, min_count: 
     return fluid & (counts >= min_count) & (C.norm(dim=1) * (spacing / rho0) < FULL_NEIGHBORHOOD)
 
 
-def density_stats(state, rho, rho0: float, initial_volume, num_scenes: int, full=None):
+def density_stats(state, rho, rho0: float, initial_volume, num_scenes: int, full):
     """Per scene ``[B]`` each: the mean density excess ``max(rho/rho0 - 1, 0)``, the max
-    ``rho / rho0``, the volume ratio ``sum m / max(rho, rho0) / V0``, and, given ``full`` (the
+    ``rho / rho0``, the volume ratio ``sum m / max(rho, rho0) / V0``, and, over ``full`` (the
     particles with a full neighbourhood, :func:`full_neighborhood`), what they miss: the mean
     deficit ``max(1 - rho/rho0, 0)`` over those particles and the volume ratio that counts their
     under-density (``m / rho`` for them, ``m / max(rho, rho0)`` at the free surface), which
-    grows where the fluid spreads apart (NaN without ``full``)."""
+    grows where the fluid spreads apart."""
     b, B = state.batch, num_scenes
     fl = state.fluid.to(rho.dtype)
     nf = scatter_sum(fl, b, B).clamp(min=1.0)
@@ -91,9 +91,6 @@ def density_stats(state, rho, rho0: float, initial_volume, num_scenes: int, full
     dmax = torch.full((B,), -math.inf, dtype=rho.dtype, device=rho.device)
     dmax = dmax.scatter_reduce(0, b, torch.where(state.fluid, rho / rho0, torch.full_like(rho, -math.inf)), "amax")
     vol = scatter_sum(state.mass * fl / rho.clamp(min=rho0), b, B) / initial_volume
-    if full is None:
-        nan = torch.full((B,), math.nan, dtype=rho.dtype, device=rho.device)
-        return err, dmax, vol, nan, nan
     ff = full.to(rho.dtype)
     deficit = scatter_sum((1.0 - rho / rho0).clamp(min=0.0) * ff, b, B) / scatter_sum(ff, b, B).clamp(min=1.0)
     judged = torch.where(full, rho, rho.clamp(min=rho0))

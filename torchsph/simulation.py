@@ -10,7 +10,7 @@ import torch
 
 from . import diagnostics
 from ._checks import check_choice, check_device, check_positive
-from .boundary_models import BOUNDARY_MODELS, get_boundary_model
+from .boundary_models import get_boundary_model
 from .boundary import EXIT_POLICIES, ParticleLeftDomain, exit_error, keep_out_of_walls, leaving, scene_row, wall_pseudo_masses
 from .buffers import Buffers
 from .context import PhaseTimer, StepContext

@@ -52,15 +52,22 @@ def cg(op, rhs, p0, settings: JacobiSettings, *, mask, batch, num_scenes, scale,
     amax = diag.abs().max() if diag.numel() else diag.new_zeros(())
     valid = mask & (diag.abs() > 1e-9 * amax)  # the unknowns, as relaxed Jacobi picks them
     zero = torch.zeros_like(rhs)
-    one = torch.ones_like(rhs)
-    k_ii = torch.where(valid, -diag / torch.where(valid, inv_rho2, one), zero)
+
+    def div(num, den, ok):
+        """``num / den`` where ``ok``, 0 elsewhere (no division by what ``ok`` leaves out)."""
+        return torch.where(ok, num / torch.where(ok, den, torch.ones_like(den)), torch.zeros_like(num))
+
+    k_ii = div(-diag, inv_rho2, valid)
     S = torch.where(valid, k_ii.clamp_min(torch.finfo(rhs.dtype).tiny).rsqrt(), zero)  # P = S y
     bound = valid & clamp if clamp is not None else torch.zeros_like(valid)
 
-    def dot(a, b):
-        return (a * b).sum().reshape(1) if B == 1 else scatter_sum(a * b, batch, B)
+    def scene_sum(x):  # [N] -> [B]
+        return x.sum().reshape(1) if B == 1 else scatter_sum(x, batch, B)
 
-    def per_row(x):  # a per-scene value [B] on the rows
+    def dot(a, b):
+        return scene_sum(a * b)
+
+    def per_row(x):  # a per-scene value [B] on the rows (one scene: it broadcasts as it is)
         return x if B == 1 else x[batch]
 
     def apply(y):
@@ -74,16 +81,21 @@ def cg(op, rhs, p0, settings: JacobiSettings, *, mask, batch, num_scenes, scale,
     def measure(err_i):
         if use_max:
             return err_i.new_zeros(B).scatter_reduce(0, batch, err_i, "amax") / scale
-        return (err_i.sum().reshape(1) if B == 1 else scatter_sum(err_i, batch, B)) / count
+        return scene_sum(err_i) / count
 
     def errors(y, g):
         """``|r_i|`` as relaxed Jacobi counts it (``r = g / S``): 0 on a clamped row at ``p = 0``
         that asks for a negative pressure."""
-        r = torch.where(valid, g / torch.where(valid, S, one), zero)
+        r = div(g, S, valid)
         return torch.where(bound & (y <= 0) & (r > 0), zero, r.abs())
 
+    def take(scenes, y_new, acc_new, y_old, acc_old):
+        """``(y, acc)``: ``y_new``, ``acc_new`` on the rows of ``scenes [B]``, the old elsewhere."""
+        rows = per_row(scenes)
+        return torch.where(rows, y_new, y_old), torch.where(rows.unsqueeze(-1), acc_new, acc_old)
+
     Ss = S * rhs
-    y = torch.where(valid, p0 * inv_rho2 / torch.where(valid, S, one), zero)
+    y = div(p0 * inv_rho2, S, valid)
     y = torch.where(bound, y.clamp(min=0.0), y)
     acc, Ky = apply(y)
     g = Ky + Ss
@@ -104,24 +116,24 @@ def cg(op, rhs, p0, settings: JacobiSettings, *, mask, batch, num_scenes, scale,
         err_i = errors(y, g)
         err = measure(err_i)
         free_err = measure(torch.where(held, zero, err_i))
-        better = renewed & (err < best_err)
-        if bool(better.any()):
-            rows = per_row(better) if B > 1 else better.expand_as(y)
-            best_y = torch.where(rows, y, best_y)
-            best_acc = torch.where(rows.unsqueeze(1), acc, best_acc)
-            best_err = torch.where(better, err, best_err)
         if initial is None:
             initial = err
         if record_history:
             history.append(err)
+        better = renewed & (err < best_err)
         done = (renewed & (err <= settings.tol) & (iterations >= settings.min_iter)) | (iterations >= settings.max_iter)
         active = active & ~done
-        if int(active.sum()) == 0:  # the one sync per iteration, as in relaxed Jacobi
-            break
         renew = active & (free_err <= settings.tol) & ~renewed
-        if bool(renew.any()):
+        # the one sync per iteration, as in relaxed Jacobi
+        still, renewing, improved = torch.stack([active.sum(), renew.sum(), better.sum()]).tolist()
+        if improved:
+            best_y, best_acc = take(better, y, acc, best_y, best_acc)
+            best_err = torch.where(better, err, best_err)
+        if still == 0:
+            break
+        if renewing:
             # new active set from the optimality conditions, pressures clamped, a fresh gradient
-            rows = per_row(renew) if B > 1 else renew.expand_as(y)
+            rows = per_row(renew)
             y = torch.where(rows & bound, y.clamp(min=0.0), y)
             acc, Ky = apply(y)
             g = Ky + Ss
@@ -135,32 +147,25 @@ def cg(op, rhs, p0, settings: JacobiSettings, *, mask, batch, num_scenes, scale,
         renewed = renewed & ~active  # a scene that stopped keeps its renewed state
         acc_d, Kd = apply(direction)
         dKd = dot(direction, Kd)
-        alpha = torch.where(active & (dKd > 0), gg / torch.where(dKd > 0, dKd, torch.ones_like(dKd)),
-                            torch.zeros_like(dKd))
-        a = per_row(alpha)
+        a = per_row(div(gg, dKd, active & (dKd > 0)))
         y = y + a * direction
         g = g + a * Kd
-        acc = acc + a.unsqueeze(-1) * acc_d if B > 1 else acc + alpha * acc_d
+        acc = acc + a.unsqueeze(-1) * acc_d
         free_g = torch.where(valid & ~held, g, zero)
         gg_new = dot(free_g, free_g)
-        beta = torch.where(gg > 0, gg_new / torch.where(gg > 0, gg, torch.ones_like(gg)), torch.zeros_like(gg))
-        direction = -free_g + per_row(beta) * direction
+        direction = -free_g + per_row(div(gg_new, gg, gg > 0)) * direction
         gg = gg_new
         iterations += active.long()
     stale = ~renewed  # scenes stopped at max_iter between renewals: a feasible p, measured afresh
     if bool(stale.any()):
-        rows = per_row(stale) if B > 1 else stale.expand_as(y)
-        y = torch.where(rows & bound, y.clamp(min=0.0), y)
+        y = torch.where(per_row(stale) & bound, y.clamp(min=0.0), y)
         acc, Ky = apply(y)
         g = Ky + Ss
         err = measure(errors(y, g))
         iterations += stale.long()
         worse = stale & (best_err < err)
         if bool(worse.any()):
-            rows = per_row(worse) if B > 1 else worse.expand_as(y)
-            y = torch.where(rows, best_y, y)
-            acc = torch.where(rows.unsqueeze(1), best_acc, acc)
+            y, acc = take(worse, best_y, best_acc, y, acc)
             err = torch.where(worse, best_err, err)
-    P = S * y
-    p = torch.where(valid, P / torch.where(valid, inv_rho2, one), zero)
+    p = div(S * y, inv_rho2, valid)
     return SolveResult(p, acc, SolveInfo(iterations, err, err <= settings.tol, history, initial))

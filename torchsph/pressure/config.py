@@ -13,7 +13,8 @@ from .jacobi import JacobiSettings
 from .solvers import SOLVERS
 
 SOLVES = ("DI", "VD", "PS")
-# the method of each solve where the settings name none (SolverConfig.solver)
+# the method of each solve where the settings name none (SolverConfig.solver); applied by
+# PressureProblem.method, which takes relaxed Jacobi instead where a wall term breaks symmetry
 DEFAULT_SOLVERS = {"DI": "jacobi", "VD": "cg", "PS": "cg"}
 
 
@@ -62,9 +63,9 @@ class SolverConfig:
     # the iterative method, a name of torchsph.pressure.SOLVERS: "jacobi" (relaxed Jacobi, the
     # paper's) or "cg" (conjugate gradients with the clamp as a bound, pressure/cg.py). solver:
     # every solve; solver_di / solver_vd / solver_ps: one solve (over solver). Unset, each solve
-    # takes DEFAULT_SOLVERS (docs/solver.md, "Solvers": the hard-case suite passes for every
-    # source term with it, and the DI solve, which converges in a few iterations where it is
-    # used, keeps the cheaper fused Jacobi sweep)
+    # takes DEFAULT_SOLVERS (docs/solver.md, "Solvers": the coarse hard-case suite passes for
+    # every source term with it, and the DI solve, which converges in a few iterations where it
+    # is used, keeps the cheaper fused Jacobi sweep)
     solver: Optional[str] = None
     solver_di: Optional[str] = None
     solver_vd: Optional[str] = None
@@ -117,7 +118,8 @@ class SolverConfig:
         jacobi = JacobiSettings(tol=getattr(self, f"tol_{key}"), omega=self.omega, min_iter=self.min_iter,
                                 max_iter=self.max_iter, norm=self.residual, accel=self.accel if accel is None else accel,
                                 chebyshev_rho=self.chebyshev_rho)
-        solver = getattr(self, f"solver_{key}") or self.solver
+        solver = getattr(self, f"solver_{key}")
+        solver = self.solver if solver is None else solver
         if solver is not None:
             check_choice("pressure solver", solver, SOLVERS)
         return SolveSpec(solve, jacobi, getattr(self, f"warm_{key}"),

@@ -9,9 +9,8 @@ import torch
 
 from ..context import PhaseTimer, StepContext
 from ..ops import scene_mean
-from .config import SolverConfig
+from .config import DEFAULT_SOLVERS, SolverConfig
 from .iisph import IISPHOperator
-from .config import DEFAULT_SOLVERS
 from .solvers import SolveResult, get_solver
 
 
