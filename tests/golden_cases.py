@@ -10,7 +10,8 @@ compiled C passes, so that no reduction's order depends on the processor, the th
 C compiler. ``tests/test_golden.py`` compares
 
 * **bit for bit** where the recording's fingerprint (:func:`fingerprint`: torch and numpy
-  versions, the processor architecture, the Python implementation) is this machine's;
+  versions, the architecture, the Python implementation, the processor model and torch's
+  kernels for it) is this machine's;
 * otherwise within the stated tolerance (:data:`RTOL`, :func:`compare`);
 * and always within the tolerance in the **native set-up** (the CPU's own kernels, every thread,
   the compiled passes), which sums in other orders: a check, on one machine, that the tolerance
@@ -174,12 +175,28 @@ def path(name):
 MANIFEST = os.path.join(GOLDEN, "MANIFEST.json")
 
 
+def _cpu_model() -> str:
+    import platform
+
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")),
+                        platform.processor() or platform.machine())
+    except OSError:
+        return platform.processor() or platform.machine()
+
+
 def fingerprint():
-    """What the pinned set-up's bits depend on: the binaries, not the processor model."""
+    """What the recording's bits are guaranteed for: the binaries, and the processor (its model
+    and the kernels torch picks for it). The pinned set-up takes the processor-dependent code
+    paths out that we know of, but only a recording of the same processor is a guarantee (a
+    library's own dispatch, libm's, numpy's could still differ), so elsewhere the comparison is
+    the tolerance's."""
     import platform
 
     return {"torch": torch.__version__, "numpy": np.__version__, "machine": platform.machine(),
-            "python": platform.python_implementation()}
+            "python": platform.python_implementation(), "cpu": _cpu_model(),
+            "capability": torch.backends.cpu.get_cpu_capability()}
 
 
 def recorded_fingerprint():
@@ -188,8 +205,8 @@ def recorded_fingerprint():
 
 
 def comparison_mode():
-    """``"bitwise"`` where the stored runs were recorded with this machine's binaries, else
-    ``"tolerance"``."""
+    """``"bitwise"`` where the stored runs were recorded on this kind of machine with these
+    binaries (:func:`fingerprint`), else ``"tolerance"``."""
     try:
         return "bitwise" if recorded_fingerprint() == fingerprint() else "tolerance"
     except (OSError, KeyError, ValueError):
@@ -321,23 +338,14 @@ def compare(got, want, mode, case=None):
 
 
 def record():
-    """Record every case in the pinned set-up, with the fingerprint of this machine's binaries."""
-    import platform
-
+    """Record every case in the pinned set-up, with the fingerprint of this machine."""
     runs = run_setup("pinned")
     os.makedirs(GOLDEN, exist_ok=True)
     for name in names():
         np.savez_compressed(path(name), **{k.replace("/", "%"): v for k, v in runs[name].items()})
         print(f"recorded {name}: {len(runs[name])} arrays")
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
-    except OSError:
-        pass
     with open(MANIFEST, "w") as f:
-        json.dump({"setup": "pinned", "env": PINNED_ENV, "fingerprint": fingerprint(), "recorded_on": cpu}, f,
-                  indent=1, sort_keys=True)
+        json.dump({"setup": "pinned", "env": PINNED_ENV, "fingerprint": fingerprint()}, f, indent=1, sort_keys=True)
         f.write("\n")
 
 

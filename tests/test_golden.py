@@ -2,8 +2,9 @@
 term, 2D and 3D, a batch, a periodic scene, the scatter layout in float32, ``torchsph run`` and
 ``torchsph generate``) reproduce the stored outputs.
 
-* In the pinned set-up, bit for bit where the recording was made with this machine's binaries
-  (torch, numpy, architecture), within the stated tolerance elsewhere; the test's id says which.
+* In the pinned set-up, bit for bit where the recording was made on this kind of machine with
+  these binaries (torch, numpy, architecture, processor model and torch's kernels for it), within
+  the stated tolerance elsewhere; the test's id says which.
 * In the native set-up (the CPU's kernels, every thread, the compiled passes: other summation
   orders), within the tolerance: the check, on one machine, that the tolerance holds what another
   machine's reductions change.
