@@ -214,7 +214,11 @@ def test_resume_after_sigkill_equals_an_uninterrupted_run(tmp_path):
                 break
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    assert not (tmp_path / "cut" / "summary.json").exists() or "finished" not in (tmp_path / "cut" / "summary.json").read_text()
+    # what the checkpoints saw is outside checkpoint.pt too: the frames and a summary saying "running"
+    killed = json.loads((tmp_path / "cut" / "summary.json").read_text())
+    assert killed["status"] == "running" and killed["t"] >= 0.1
+    with np.load(tmp_path / "cut" / "trajectory.npz") as z:
+        assert z["t"][-1] == pytest.approx(killed["t"]) and len(z["t"]) >= 3
     out = _run(["run", "--resume", "cut"], tmp_path)
     assert out.returncode == 0, out.stderr
 
@@ -233,6 +237,73 @@ def test_resume_after_sigkill_equals_an_uninterrupted_run(tmp_path):
     full = json.loads((tmp_path / "full" / "summary.json").read_text())
     cut = json.loads((tmp_path / "cut" / "summary.json").read_text())
     assert cut["status"] == "finished" and cut["steps"] == full["steps"] and cut["iterations_total"] == full["iterations_total"]
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP"])
+def test_sigterm_and_sighup_end_a_run_like_ctrl_c(tmp_path, sig):
+    """What `timeout`, SLURM, docker and systemd send: the run writes its summary and frames,
+    says so, and exits with 128 + the signal's number."""
+    import signal
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-m", "torchsph", "run", "dam_break_2d", "--spacing", "0.05", "--t-end",
+                             "30", "--frame-dt", "0.01", "--out", "o", "--quiet", "--no-tensorboard"],
+                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    stats = tmp_path / "o" / "stats.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (stats.exists() and len(stats.read_text().splitlines()) >= 20):
+        time.sleep(0.05)
+    proc.send_signal(getattr(signal, sig))
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + getattr(signal, sig), err
+    assert f"stopped by {sig}" in err
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and summary["steps"] >= 20
+    with np.load(tmp_path / "o" / "trajectory.npz") as z:
+        assert z["t"][-1] == pytest.approx(summary["t"])
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--set", "solver.bogus=1"], "unknown solver setting(s) 'bogus'"),
+    (["--set", "solver.max_iter=0"], "max_iter"),
+    (["--set", "solver.omega=nan"], "solver setting omega must be a finite number"),
+    (["--scalars-every", "-1"], "--scalars-every must be an integer >= 0"),
+    (["--source", "bogus"], "unknown source term"),
+])
+def test_a_refused_run_leaves_nothing_behind_and_the_corrected_one_runs(tmp_path, args, message):
+    base = ["run", "dam_break_2d", "--spacing", "0.1", "--t-end", "0.01", "--out", "o", "--quiet"]
+    out = _run(base + args, tmp_path)
+    assert out.returncode == 2 and message in out.stderr, out.stderr
+    assert not (tmp_path / "o").exists()
+    assert _run(base, tmp_path).returncode == 0
+
+
+def test_a_missing_neighbor_backend_is_refused_before_the_run_starts(tmp_path):
+    from torchsph.neighbors import torch_cluster_available
+
+    if torch_cluster_available():
+        pytest.skip("torch-cluster is installed here, so the backend is not missing")
+    out = _run(["run", "dam_break_2d", "--spacing", "0.1", "--t-end", "0.01", "--out", "o", "--quiet",
+                "--neighbor-backend", "torch_cluster"], tmp_path)
+    assert out.returncode == 2 and "needs the torch-cluster package" in out.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_source_names_are_taken_in_any_case(tmp_path):
+    out = _run(["run", "dam_break_2d", "--spacing", "0.1", "--t-end", "0.01", "--out", "o", "--quiet", "--source",
+                "di", "--no-tensorboard"], tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["source"] == "DI"
+
+
+def test_a_scene_file_too_large_for_memory_is_refused_before_it_is_built(tmp_path):
+    (tmp_path / "huge.yaml").write_text(
+        "dim: 3\nspacing: 0.001\nfluid:\n  - box: {lower: [0, 0, 0], upper: [1, 1, 1]}\n"
+        "walls:\n  - tank: {lower: [-0.01, -0.01, -0.01], upper: [1.01, 2, 1.01], open: [top]}\n")
+    pytest.importorskip("yaml")
+    out = _run(["run", "huge.yaml", "--t-end", "0.01", "--out", "y", "--quiet"], tmp_path)
+    assert out.returncode == 2 and "would make about 1e+09 particles" in out.stderr and "spacing of at least" in out.stderr
+    assert not (tmp_path / "y").exists()
 
 
 def test_resume_without_a_checkpoint_says_how(tmp_path):
@@ -280,16 +351,31 @@ def test_a_tiny_frame_dt_ends_with_a_frame_per_step(tmp_path):
         assert len(z["t"]) == 6  # the start and each of the 5 steps of 4 ms
 
 
-def test_resuming_a_finished_run_says_so_and_changes_nothing(tmp_path):
+def test_resuming_a_finished_run_says_so_and_extending_it_continues_where_it_ended(tmp_path):
     base = ["run", "dam_break_2d", "--spacing", "0.1", "--t-end", "0.02", "--frame-dt", "0.01", "--out", "o",
             "--quiet", "--no-tensorboard", "--checkpoint-every", "0.01"]
     assert _run(base, tmp_path).returncode == 0
     summary = (tmp_path / "o" / "summary.json").read_text()
     out = _run(["run", "--resume", "o"], tmp_path)
-    assert out.returncode == 2 and "had already finished" in out.stderr
+    assert out.returncode == 2 and "had already finished" in out.stderr and "--t-end T" in out.stderr
     assert (tmp_path / "o" / "summary.json").read_text() == summary
-    out = _run(["run", "--resume", "o", "--t-end", "5"], tmp_path)
-    assert out.returncode == 2 and ("drop --t-end" in out.stderr or "had already finished" in out.stderr)
+    out = _run(["run", "--resume", "o", "--t-end", "0.01"], tmp_path)
+    assert out.returncode == 2 and "is not after the checkpoint" in out.stderr
+    out = _run(["run", "--resume", "o", "--t-end", "0.04"], tmp_path)
+    assert out.returncode == 0, out.stderr
+    extended = json.loads((tmp_path / "o" / "summary.json").read_text())
+    # the oracle: one simulation run to 0.02 s, then on to 0.04 s
+    from torchsph import Simulation, make_scene
+
+    sim = Simulation(make_scene("dam_break_2d", spacing=0.1))
+    steps = len(sim.run(0.02)) + len(sim.run(0.04))
+    assert extended["status"] == "finished" and extended["t"] == pytest.approx(0.04) and extended["steps"] == steps
+    lines = [json.loads(x) for x in (tmp_path / "o" / "stats.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == list(range(1, steps + 1))
+    with np.load(tmp_path / "o" / "trajectory.npz") as z:
+        assert np.all(np.diff(z["t"]) > 0) and z["t"][-1] == pytest.approx(0.04)
+        fluid = sim.state.fluid
+        np.testing.assert_array_equal(z["pos"][-1], sim.state.pos[fluid].numpy().astype(z["pos"].dtype))
 
 
 def test_vtk_without_frames_is_refused_before_an_earlier_run_is_replaced(tmp_path):

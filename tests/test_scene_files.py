@@ -105,3 +105,20 @@ def test_the_python_example_of_docs_scenes_runs():
     env = {}
     exec(compile(code, "docs/scenes.md", "exec"), env)
     env["sim"].step()
+
+
+def test_a_scene_file_particle_outside_its_domain_is_refused_at_load(tmp_path):
+    data = {"dim": 2, "spacing": 0.05, "domain": {"lower": [0, 0], "upper": [1.2, 2.0]},
+            "fluid": [{"box": {"lower": [0.1, 0.1], "upper": [0.5, 0.5]}},
+                      {"sphere": {"center": [5, 5], "radius": 0.1}}]}
+    (tmp_path / "s.json").write_text(json.dumps(data))
+    with pytest.raises(SceneFileError, match="s.json: fluid particle .* starts outside the domain .*enlarge the domain"):
+        load_scene(str(tmp_path / "s.json"))
+
+
+def test_a_scene_file_whose_fluid_reaches_through_its_walls_is_refused(tmp_path):
+    data = {"dim": 2, "spacing": 0.05, "fluid": [{"box": {"lower": [-0.3, 0.05], "upper": [0.5, 0.5]}}],
+            "walls": [{"tank": {"lower": [0, 0], "upper": [1, 1], "open": ["top"]}}]}
+    (tmp_path / "s.json").write_text(json.dumps(data))
+    with pytest.raises(SceneFileError, match="s.json: the fluid of scene 's' overlaps its walls"):
+        load_scene(str(tmp_path / "s.json"))

@@ -70,3 +70,79 @@ def test_the_3d_drop_falls_down():
     sim.run(0.1)
     v = sim.state.vel[: scene.num_fluid][block].mean(0)  # no particle leaves: rows keep their order
     assert float(v[1]) < -0.1 and float(v[[0, 2]].abs().max()) < 0.05 * abs(float(v[1]))
+
+
+# ------------------------------------------------------------------ scenes checked when they load
+def _broken(how):
+    s = make_scene("dam_break_2d", spacing=0.05)
+    if how == "outside":
+        s.fluid_pos[0] = torch.tensor([100.0, 100.0])
+    elif how == "overlap":
+        s.fluid_pos[0] = s.boundary_pos[3] + 0.1 * s.spacing
+    elif how == "empty":
+        s.fluid_pos, s.fluid_vel = s.fluid_pos[:0], s.fluid_vel[:0]
+    elif how == "nan":
+        s.fluid_pos[5, 1] = float("nan")
+    elif how == "velocity":
+        s.fluid_vel = s.fluid_vel[:3]
+    elif how == "wall outside":
+        s.boundary_pos[0] = torch.tensor([-50.0, 0.0])
+    return s
+
+
+@pytest.mark.parametrize("how, message", [
+    ("outside", "fluid particle 0 of scene 'dam_break_2d' starts outside the domain ([100, 100]"),
+    ("overlap", "the fluid of scene 'dam_break_2d' overlaps its walls: fluid particle 0"),
+    ("empty", "scene 'dam_break_2d' has no fluid particle"),
+    ("nan", "fluid particle 5 of scene 'dam_break_2d' has a position that is not finite"),
+    ("velocity", "give one velocity per fluid particle"),
+    ("wall outside", "wall particle 0 of scene 'dam_break_2d' starts outside the domain"),
+])
+def test_a_scene_that_cannot_start_is_refused_naming_the_particle_and_the_fix(how, message):
+    with pytest.raises(ValueError) as exc:
+        Simulation(_broken(how))
+    assert message in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_the_overlap_check_measures_the_distance_to_the_nearest_wall_particle():
+    """Oracle: the brute-force nearest fluid-wall distance; refused exactly where it is below
+    ``OVERLAP`` spacings, and the message gives that distance."""
+    from torchsph.scenes import OVERLAP
+
+    outcomes = set()
+    for offset in (0.2, 0.45, 0.49, 0.51, 0.55, 0.8, 1.0):
+        s = make_scene("hydrostatic", depth=0.3, width=0.3, spacing=0.05)
+        s.fluid_pos[0] = s.boundary_pos[s.boundary_pos[:, 1].argmax()] + torch.tensor([0.3, offset]) * s.spacing
+        d = torch.cdist(s.fluid_pos, s.boundary_pos).min().item() / s.spacing
+        try:
+            s.check()
+            refused = False
+        except ValueError as exc:
+            refused = True
+            assert f"is {d:.2g} spacings from the wall particle" in str(exc)
+        assert refused == (d < OVERLAP), (offset, d)
+        outcomes.add(refused)
+    assert outcomes == {True, False}
+
+
+def test_scene_arrays_may_be_lists_or_numpy_and_bad_shapes_are_named():
+    import numpy as np
+
+    s = make_scene("dam_break_2d", spacing=0.1)
+    ref = Simulation(s).state.pos.clone()
+    s.fluid_pos = s.fluid_pos.tolist()
+    s.fluid_vel = np.asarray(s.fluid_vel)
+    assert torch.equal(Simulation(s).state.pos, ref)
+    s.fluid_pos = "abc"
+    with pytest.raises(ValueError, match="fluid_pos must be an \\[N, d\\] array of numbers"):
+        Simulation(s)
+    s.fluid_pos = [[0.1, 0.1, 0.1, 0.1]]
+    with pytest.raises(ValueError, match="must have shape \\[N, 2\\] or \\[N, 3\\], got \\[1, 4\\]"):
+        Simulation(s)
+
+
+def test_dtype_may_be_named_by_a_string():
+    s = make_scene("dam_break_2d", spacing=0.1)
+    assert Simulation(s, dtype="float32").dtype == torch.float32
+    with pytest.raises(ValueError, match="dtype must be torch.float32 or torch.float64"):
+        Simulation(s, dtype="float16")

@@ -37,6 +37,15 @@ class Registry(dict):
         return deco
 
     def lookup(self, name: str):
-        """The entry ``name``; an unknown name is an error listing the valid ones."""
+        """The entry ``name`` (a name that differs only in case is taken: ``"di"`` is ``"DI"``);
+        an unknown name is an error listing the valid ones."""
+        return self[self.canonical(name)]
+
+    def canonical(self, name: str) -> str:
+        """The registered spelling of ``name``, which may differ from it only in case."""
+        if isinstance(name, str) and name not in self:
+            same = [k for k in self if isinstance(k, str) and k.lower() == name.lower()]
+            if len(same) == 1:
+                return same[0]
         check_choice(self.kind, name, self)
-        return self[name]
+        return name

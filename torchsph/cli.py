@@ -3,16 +3,58 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
 import os
+import signal
 import sys
+import threading
 
 import torch
 
 from ._checks import check_device
 from .boundary_models import BOUNDARY_MODELS
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP (what ``timeout``, SLURM, docker and systemd send, or a closed terminal),
+    raised where the run is, so that it ends as after Ctrl-C: its files written, then the exit
+    status ``128 + signal``."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def signals_as_interrupts():
+    """Within it, SIGTERM and SIGHUP raise :class:`Terminated` (a ``KeyboardInterrupt``); a
+    second signal while the run writes its files is ignored, so that they are complete."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    sigs = [sig for sig in (getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None)) if sig is not None]
+
+    def handler(signum, frame):
+        for sig in sigs:
+            signal.signal(sig, signal.SIG_IGN)
+        raise Terminated(signum)
+
+    old = {sig: signal.signal(sig, handler) for sig in sigs}
+    try:
+        yield
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+def _stopped(exc: KeyboardInterrupt, out: str, then: str) -> int:
+    """The message and exit status of a run stopped by Ctrl-C or a signal."""
+    how = f"stopped by {exc}" if isinstance(exc, Terminated) else "interrupted"
+    print(f"{how}; {then} {os.path.abspath(out)}", file=sys.stderr)
+    return 128 + exc.signum if isinstance(exc, Terminated) else 130
 
 
 def _parse_sets(items):
@@ -145,14 +187,23 @@ def _resume(ap, args):
         raise ValueError(f"no checkpoint.pt in {args.resume}: only a run started with --checkpoint-every can be "
                          "resumed")
     ckpt = torch.load(path, weights_only=False)
-    if ckpt["sim"]["t"] >= ckpt["run"]["t_end"] * (1 - 1e-12):
-        raise ValueError(f"the run in {args.resume} had already finished (t = {ckpt['sim']['t']:g} s, t_end "
-                         f"{ckpt['run']['t_end']:g} s); there is nothing to resume")
-    extra = [a for a in ("scene", "t_end", "out") if getattr(args, a) is not None]
+    t, t_end = ckpt["sim"]["t"], ckpt["run"]["t_end"]
+    extra = [a for a in ("scene", "out") if getattr(args, a) is not None]
     if extra:
-        raise ValueError(f"--resume continues the run with the command it was started with; drop "
-                         f"{', '.join('--' + a.replace('_', '-') if a != 'scene' else 'SCENE' for a in extra)}")
-    resumed = ap.parse_args(ckpt["run"]["command"]["argv"])
+        raise ValueError(f"--resume continues the run with the command it was started with (--t-end may be later); "
+                         f"drop {', '.join('--' + a if a != 'scene' else 'SCENE' for a in extra)}")
+    argv = list(ckpt["run"]["command"]["argv"])
+    if args.t_end is not None:  # extend (or finish) the run at a later time
+        if not (math.isfinite(args.t_end) and args.t_end > t * (1 + 1e-12)):
+            raise ValueError(f"--t-end {args.t_end:g} s is not after the checkpoint of {args.resume} (t = {t:g} s); "
+                             "give a later time")
+        argv += ["--t-end", repr(float(args.t_end))]  # argparse keeps the last
+        ckpt["run"]["t_end"] = args.t_end
+    elif t >= t_end * (1 - 1e-12):
+        raise ValueError(f"the run in {args.resume} had already finished (t = {t:g} s, t_end {t_end:g} s); extend it "
+                         f"to a later time with --resume {args.resume} --t-end T")
+    ckpt["run"]["command"] = dict(ckpt["run"]["command"], argv=argv)
+    resumed = ap.parse_args(argv)
     if resumed.tensorboard is None:  # events beside the run, wherever the folder is now
         resumed.out = args.resume
     elif os.path.abspath(resumed.out) != os.path.abspath(args.resume):
@@ -162,6 +213,11 @@ def _resume(ap, args):
 
 
 def main(argv=None) -> int:
+    with signals_as_interrupts():
+        return _main(argv)
+
+
+def _main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     ap = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -218,9 +274,8 @@ def main(argv=None) -> int:
                 seed=args.seed, format=args.format, device=args.device, dtype=args.dtype, relax_steps=args.relax_steps,
             )
             summary = generate(cfg, args.out, progress=not args.quiet)
-        except KeyboardInterrupt:
-            print(f"interrupted; rerun the same command to resume into {os.path.abspath(args.out)}", file=sys.stderr)
-            return 130
+        except KeyboardInterrupt as exc:
+            return _stopped(exc, args.out, "rerun the same command to resume into")
         except (ValueError, RuntimeError) as exc:
             print(f"torchsph: error: {exc}", file=sys.stderr)
             return 2
@@ -255,16 +310,22 @@ def main(argv=None) -> int:
             scene = load_scene(args.scene)
         else:
             scene = make_scene(args.scene, **params)
-        if args.vtk:  # checked before an earlier run could be replaced
+        # everything is checked before anything is written: a refused command leaves no folder
+        if args.vtk:
             check_vtk(args.frame_dt)
-        if resume is None:
-            prepare_run_folder(args.out, args.overwrite)
+        if not args.no_tensorboard:
+            from .io.tensorboard import check_cadences
+
+            check_cadences(**{f"--{k}-every": getattr(args, f"{k}_every")
+                              for k in ("scalars", "histograms", "images", "history")})
         sim = Simulation(scene, source=args.source, dt=args.dt, cfl=args.cfl, dt_max=args.dt_max,
                          device=args.device, dtype=getattr(torch, args.dtype), solver=solver,
                          neighbor_backend=args.neighbor_backend, boundary_model=args.boundary_model)
         if resume is not None:
             sim.load_state_dict(resume["sim"])
-        print(f"{scene.describe()}; source {args.source}; output in {os.path.abspath(args.out)}", file=sys.stderr)
+        else:
+            prepare_run_folder(args.out, args.overwrite)
+        print(f"{scene.describe()}; source {sim.source.name}; output in {os.path.abspath(args.out)}", file=sys.stderr)
         tensorboard = None
         if not args.no_tensorboard:
             tb_dir = args.tensorboard or os.path.join(args.out, "tensorboard")
@@ -282,9 +343,8 @@ def main(argv=None) -> int:
         summary = run_to_directory(sim, args.t_end, args.out, frame_dt=args.frame_dt, progress=not args.quiet,
                                    tensorboard=tensorboard, checkpoint_every=args.checkpoint_every,
                                    command={"argv": argv}, resume=resume, vtk=args.vtk)
-    except KeyboardInterrupt:
-        print(f"interrupted; what was computed is in {os.path.abspath(args.out)}", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        return _stopped(exc, args.out, "what was computed is in")
     except ValueError as exc:
         print(f"torchsph: error: {exc}", file=sys.stderr)
         return 2

@@ -518,6 +518,17 @@ BACKENDS: Dict[str, object] = {
 }
 
 
+def check_neighbor_backend(backend: str) -> str:
+    """``backend`` if it is ``"auto"`` or a name of ``BACKENDS`` that can run here; else a
+    one-line error naming the fix (checked when a simulation is built, not at its first step)."""
+    if backend != "auto":
+        check_choice("neighbor backend", backend, BACKENDS)
+    if backend == "torch_cluster" and not torch_cluster_available():
+        raise ValueError("neighbor backend 'torch_cluster' needs the torch-cluster package: install torch first, then "
+                         "`pip install --no-build-isolation torch-cluster`; or use the backend 'auto'")
+    return backend
+
+
 def find_neighbors(
     pos: torch.Tensor,
     radius: float,

@@ -69,33 +69,12 @@ def run_to_directory(
         if frames is not None:
             frames.restore(run_state["frames"])
     observers += [o for o in (stats, totals, frames, ProgressBar(t_end, enabled=progress)) if o is not None]
-    if checkpoint_every:
-        def extra():
-            return {"command": command, "t_end": t_end, "stats_lines": totals.steps, "totals": totals.state(),
-                    "frames": frames.state() if frames is not None else None,
-                    "tensorboard": logger.state() if logger is not None else None}
-
-        observers.append(Checkpointer(os.path.join(out, "checkpoint.pt"), checkpoint_every, extra,
-                                      next_t=resume["next_checkpoint"] if resume else None))
-    for obs in observers:
-        sim.add_observer(obs)
-    status, error = "finished", None
     t0 = time.perf_counter()
-    failure = None
-    try:
-        sim.run(t_end)  # the frames record the first state at or after each frame time
-    except KeyboardInterrupt:
-        status = "interrupted"
-    except ValueError as exc:  # a particle left the domain, or the state blew up
-        status, error = "error", str(exc)
-    except Exception as exc:  # anything else (out of memory, ...) is recorded, then raised
-        status, error, failure = "error", f"{type(exc).__name__}: {exc}", exc
-    finally:
-        stats.close()
-        wall = time.perf_counter() - t0
+
+    def summary_of(status: str, error: Optional[str]) -> dict:
         scene = sim.scenes[0]
         steps, last = totals.steps, totals.last
-        summary = dict(
+        return dict(
             scene=scene.name,
             params=scene.params,
             source=sim.source.name,
@@ -112,7 +91,7 @@ def run_to_directory(
             dt=sim.fixed_dt,
             cfl=sim.cfl,
             solver=dict(vars(sim.config)), boundary_model=sim.walls.name,
-            wall_s=wall,
+            wall_s=time.perf_counter() - t0,
             ms_per_step={k: v / max(steps, 1) for k, v in totals.ms.items()},
             ms_per_pressure_solve=totals.ms.get("pressure", 0.0) / max(steps * len(totals.iterations), 1),
             iterations_total=totals.iterations,
@@ -128,19 +107,51 @@ def run_to_directory(
             versions=versions(),
             **(extra_summary or {}),
         )
+
+    def write_outputs(status: str, error: Optional[str]) -> dict:
+        """summary.json and trajectory.npz as they stand: at the end, and with every checkpoint
+        (status "running"), so that a run killed outright (SIGKILL, power) keeps its frames up
+        to its last checkpoint outside checkpoint.pt too."""
+        summary = summary_of(status, error)
         atomic_json(os.path.join(out, "summary.json"), summary)
         if frames:
             frames.write(os.path.join(out, "trajectory.npz"), sim)
-            if vtk:
-                from .io.vtk import export_run
+        return summary
 
-                export_run(out)
+    if checkpoint_every:
+        def extra():
+            return {"command": command, "t_end": t_end, "stats_lines": totals.steps, "totals": totals.state(),
+                    "frames": frames.state() if frames is not None else None,
+                    "tensorboard": logger.state() if logger is not None else None}
+
+        observers.append(Checkpointer(os.path.join(out, "checkpoint.pt"), checkpoint_every, extra,
+                                      next_t=resume["next_checkpoint"] if resume else None,
+                                      after=lambda: write_outputs("running", None)))
+    for obs in observers:
+        sim.add_observer(obs)
+    status, error = "finished", None
+    failure = interrupt = None
+    try:
+        sim.run(t_end)  # the frames record the first state at or after each frame time
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM / SIGHUP where the caller turns them into this
+        status, interrupt = "interrupted", exc
+    except ValueError as exc:  # a particle left the domain, or the state blew up
+        status, error = "error", str(exc)
+    except Exception as exc:  # anything else (out of memory, ...) is recorded, then raised
+        status, error, failure = "error", f"{type(exc).__name__}: {exc}", exc
+    finally:
+        stats.close()
+        summary = write_outputs(status, error)
+        if frames and vtk:
+            from .io.vtk import export_run
+
+            export_run(out)
         for obs in observers:
             sim.remove_observer(obs)
             if hasattr(obs, "close") and obs is not stats:
                 obs.close()
-    if status == "interrupted":
-        raise KeyboardInterrupt
+    if interrupt is not None:
+        raise interrupt
     if failure is not None:
         raise failure
     return summary

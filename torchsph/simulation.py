@@ -17,7 +17,7 @@ from .context import PhaseTimer, StepContext
 from .diagnostics import StepInfo
 from .forces import BodyForce, StepLimited
 from .kernels import get_kernel
-from .neighbors import find_neighbors
+from .neighbors import check_neighbor_backend, find_neighbors
 from .observers import check_observer, notify, wants_history
 from .ops import scatter_sum
 from .pairs import BACKENDS, PairSums
@@ -120,17 +120,21 @@ class Simulation:
         scenes = [make_scene(s) if isinstance(s, str) else s for s in scenes]
         if not scenes:
             raise ValueError("Simulation needs at least one scene")
+        for s in scenes:
+            s.check()
         self._check_compatible(scenes)
         self.source = get_source_term(source)
         self.walls = get_boundary_model(boundary_model)
         # the scene's own solver settings (a scene file's), then the caller's
         asked = {**scenes[0].solver, **(vars(solver) if isinstance(solver, SolverConfig) else (solver or {}))}
         self.config = SolverConfig.from_dict(asked)
+        if isinstance(dtype, str):  # "float32", "torch.float64"
+            dtype = {"float32": torch.float32, "float64": torch.float64}.get(dtype.replace("torch.", ""), dtype)
         if dtype not in (torch.float32, torch.float64):
-            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+            raise ValueError(f"dtype must be torch.float32 or torch.float64 (or 'float32', 'float64'), got {dtype!r}")
         self.device = check_device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
-        self.neighbor_backend = neighbor_backend
+        self.neighbor_backend = check_neighbor_backend(neighbor_backend)
         check_choice("operator layout", operator, BACKENDS)
         self.operator = operator
         if on_exit is not None:

@@ -45,6 +45,14 @@ from ..pressure import SOLVES
 from .render import frame_box, render_particles, save_png, with_colorbar
 
 
+def check_cadences(**every) -> None:
+    """Each cadence (steps between records) an integer >= 0; the error names the setting (and
+    is raised before any event file is made)."""
+    for name, v in every.items():
+        if not (isinstance(v, int) and not isinstance(v, bool) and v >= 0):
+            raise ValueError(f"{name} must be an integer >= 0 (0 turns it off), got {v!r}")
+
+
 class TensorBoardLogger(Observer):
     """Writes a :class:`~torchsph.Simulation`'s per-step statistics to TensorBoard.
 
@@ -74,6 +82,8 @@ class TensorBoardLogger(Observer):
         flush_secs: int = 10,
         purge_step: Optional[int] = None,
     ):
+        check_cadences(scalars_every=scalars_every, histograms_every=histograms_every, images_every=images_every,
+                       history_every=history_every, flush_every=flush_every)
         if writer is None:
             if log_dir is None:
                 raise ValueError("TensorBoardLogger needs a log_dir or a SummaryWriter (writer=...)")
@@ -81,10 +91,6 @@ class TensorBoardLogger(Observer):
 
             # purge_step: a resumed run hides the events it logged after its checkpoint
             writer = SummaryWriter(log_dir=log_dir, flush_secs=flush_secs, purge_step=purge_step)
-        for name, v in dict(scalars_every=scalars_every, histograms_every=histograms_every,
-                            images_every=images_every, history_every=history_every, flush_every=flush_every).items():
-            if not (isinstance(v, int) and v >= 0):
-                raise ValueError(f"{name} must be an integer >= 0 (0 turns it off), got {v!r}")
         self.writer = writer
         self.scalars_every, self.histograms_every = scalars_every, histograms_every
         self.images_every, self.history_every = images_every, history_every

@@ -136,17 +136,21 @@ class ProgressBar(Observer):
     """:class:`Progress` over the simulated time, with the iterations and vmax of each step."""
 
     def __init__(self, t_end: float, enabled: bool = True, stream=None):
-        self.bar = Progress(t_end, stream=stream, enabled=enabled, label="", unit="s")
-        self.steps = 0
+        self.t_end, self.enabled, self.stream = t_end, enabled, stream
+        self.bar = None
+
+    def on_start(self, sim, t_end):
+        # counted like the summary: from the run's start, also when it was resumed
+        self.bar = Progress(self.t_end, stream=self.stream, enabled=self.enabled, label="", unit="s", start=sim.t)
 
     def on_step(self, sim, info):
-        self.steps += 1
         line = info.scene(0)
         its = "+".join(str(v) for v in line["iterations"].values())
-        self.bar.update(sim.t, f"step {self.steps} it {its} vmax {line['vmax']:.3g}")
+        self.bar.update(sim.t, f"step {sim.step_count} it {its} vmax {line['vmax']:.3g}")
 
     def on_end(self, sim, status):
-        self.bar.update(sim.t, f"step {self.steps} {status}", final=True)
+        if self.bar is not None:
+            self.bar.update(sim.t, f"step {sim.step_count} {status}", final=True)
 
 
 class Checkpointer(Observer):
@@ -154,8 +158,9 @@ class Checkpointer(Observer):
     or after every ``every`` simulated seconds: the simulation's :meth:`Simulation.state_dict`
     and ``extra()``, the run's own state (its writers' positions, its command)."""
 
-    def __init__(self, path: str, every: float, extra, next_t: Optional[float] = None):
+    def __init__(self, path: str, every: float, extra, next_t: Optional[float] = None, after=None):
         self.path, self.every, self.extra, self.next = path, every, extra, next_t
+        self.after = after  # called after each checkpoint (the run's other files as they stand)
 
     def on_start(self, sim, t_end):
         if self.next is None:
@@ -167,9 +172,15 @@ class Checkpointer(Observer):
                 self.next += self.every
             self.write(sim)
 
+    def on_end(self, sim, status):
+        if status == "finished":  # the end state too, so that the run can be extended (--resume --t-end)
+            self.write(sim)
+
     def write(self, sim):
         import torch
 
         data = {"sim": sim.state_dict(), "run": self.extra(), "next_checkpoint": self.next}
         torch.save(data, self.path + ".tmp")
         os.replace(self.path + ".tmp", self.path)
+        if self.after is not None:
+            self.after()

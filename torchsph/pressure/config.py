@@ -51,6 +51,10 @@ class SolverConfig:
     # the cases of docs/solver.md, "Warm starts"; None: off
     warm_vd_dense: Optional[float] = None
     residual: str = "mean"  # "mean" or "max" over the fluid of |s_i - (A p)_i| / rho0
+    # per solve, in place of residual (None: residual)
+    residual_di: Optional[str] = None
+    residual_vd: Optional[str] = None
+    residual_ps: Optional[str] = None
     # "jacobi" (the paper's relaxed Jacobi) or "chebyshev" (the Chebyshev semi-iteration around
     # it, pressure/jacobi.py), with the spectral radius chebyshev_rho (0: estimated per scene)
     accel: str = "jacobi"
@@ -115,8 +119,9 @@ class SolverConfig:
         check_choice("solve", solve, SOLVES)
         key = solve.lower()
         accel = getattr(self, f"accel_{key}")
+        norm = getattr(self, f"residual_{key}")
         jacobi = JacobiSettings(tol=getattr(self, f"tol_{key}"), omega=self.omega, min_iter=self.min_iter,
-                                max_iter=self.max_iter, norm=self.residual, accel=self.accel if accel is None else accel,
+                                max_iter=self.max_iter, norm=self.residual if norm is None else norm, accel=self.accel if accel is None else accel,
                                 chebyshev_rho=self.chebyshev_rho)
         solver = getattr(self, f"solver_{key}")
         solver = self.solver if solver is None else solver

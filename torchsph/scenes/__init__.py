@@ -56,6 +56,73 @@ class Scene:
     wall_motions: list = field(default_factory=list)
     solver: dict = field(default_factory=dict)  # solver settings the scene asks for (SolverConfig fields)
 
+    def __post_init__(self):
+        self.fluid_pos, self.fluid_vel, self.boundary_pos = self._arrays()
+
+    def _arrays(self):
+        """The particle arrays as float64 tensors (lists and numpy arrays are taken as they
+        are), with a one-line error where a shape is wrong."""
+        out = []
+        for name in ("fluid_pos", "fluid_vel", "boundary_pos"):
+            value = getattr(self, name)
+            if not isinstance(value, torch.Tensor):
+                try:
+                    value = torch.as_tensor(value, dtype=torch.float64)
+                except (TypeError, ValueError, RuntimeError):
+                    raise ValueError(f"scene {self.name!r}: {name} must be an [N, d] array of numbers "
+                                     f"(a tensor, numpy array or nested list), got {type(value).__name__}") from None
+            if name == "boundary_pos" and value.numel() == 0:
+                value = value.reshape(0, out[0].shape[1] if out and out[0].dim() == 2 else 2)
+            if value.dim() != 2 or value.shape[1] not in (2, 3):
+                raise ValueError(f"scene {self.name!r}: {name} must have shape [N, 2] or [N, 3], got "
+                                 f"{list(value.shape)}")
+            out.append(value.to(torch.float64))
+        if out[1].shape != out[0].shape:
+            raise ValueError(f"scene {self.name!r}: fluid_vel has shape {list(out[1].shape)}, fluid_pos "
+                             f"{list(out[0].shape)}; give one velocity per fluid particle")
+        if out[2].shape[1] != out[0].shape[1]:
+            raise ValueError(f"scene {self.name!r}: boundary_pos is {out[2].shape[1]}D, fluid_pos "
+                             f"{out[0].shape[1]}D")
+        return out
+
+    def check(self) -> None:
+        """Refuse a scene that cannot start: no fluid, a particle that is not finite or lies
+        outside the domain at t = 0, or fluid overlapping the walls (a fluid particle closer
+        than ``OVERLAP`` spacings to a wall particle). Called by :class:`Simulation`; the
+        errors name the particle and the fix."""
+        self.fluid_pos, self.fluid_vel, self.boundary_pos = self._arrays()
+        if self.num_fluid == 0:
+            raise ValueError(f"scene {self.name!r} has no fluid particle; give it some fluid")
+        if self.domain.dim != self.dim:
+            raise ValueError(f"scene {self.name!r} is {self.dim}D but its domain is {self.domain.dim}D")
+        lo = torch.tensor(self.domain.lower, dtype=torch.float64)
+        hi = torch.tensor(self.domain.upper, dtype=torch.float64)
+        closed = ~torch.tensor(self.domain.periodic)
+        for name, pos in (("fluid", self.fluid_pos), ("wall", self.boundary_pos)):
+            bad = ~torch.isfinite(pos).all(1)
+            if bool(bad.any()):
+                k = int(torch.nonzero(bad)[0])
+                raise ValueError(f"{name} particle {k} of scene {self.name!r} has a position that is not finite "
+                                 f"({pos[k].tolist()})")
+            out = (((pos < lo) | (pos > hi)) & closed).any(1)
+            if bool(out.any()):
+                k = int(torch.nonzero(out)[0])
+                raise ValueError(
+                    f"{name} particle {k} of scene {self.name!r} starts outside the domain "
+                    f"({_fmt(pos[k])} against lower {_fmt(lo)}, upper {_fmt(hi)}); {int(out.sum())} particle(s) "
+                    "lie outside: move them inside or enlarge the domain")
+        if not bool(torch.isfinite(self.fluid_vel).all()):
+            k = int(torch.nonzero(~torch.isfinite(self.fluid_vel).all(1))[0])
+            raise ValueError(f"fluid particle {k} of scene {self.name!r} has a velocity that is not finite")
+        if self.num_boundary:
+            dist, k, b = _nearest_wall(self.fluid_pos, self.boundary_pos, OVERLAP * self.spacing)
+            if k is not None:
+                raise ValueError(
+                    f"the fluid of scene {self.name!r} overlaps its walls: fluid particle {k} at "
+                    f"{_fmt(self.fluid_pos[k])} is {dist / self.spacing:.2g} spacings from the wall particle at "
+                    f"{_fmt(self.boundary_pos[b])} (at least {OVERLAP:g} needed); keep the fluid inside the walls, "
+                    "about one spacing away from them")
+
     @property
     def dim(self) -> int:
         return int(self.fluid_pos.shape[1])
@@ -155,6 +222,34 @@ def make_scene(name: str, **params) -> Scene:
             "empty or smaller than one spacing; enlarge it or use a smaller spacing"
         )
     return scene
+
+
+# a fluid particle nearer than this many spacings to a wall particle is an overlap (Scene.check):
+# the scenes start 1.1 spacings from the walls (rest_wall_gap), a wall reaching through the fluid
+# leaves particles at any distance down to 0
+OVERLAP = 0.5
+
+
+def _fmt(x: torch.Tensor) -> str:
+    return "[" + ", ".join(f"{float(v):.4g}" for v in x) + "]"
+
+
+def _nearest_wall(fluid: torch.Tensor, wall: torch.Tensor, radius: float):
+    """``(distance, fluid index, wall index)`` of the closest fluid-wall pair within ``radius``
+    (a cell list over both, no periodic images), or ``(None, None, None)``."""
+    from ..neighbors import find_neighbors
+
+    pos = torch.cat([fluid, wall])
+    nf = fluid.shape[0]
+    nbrs = find_neighbors(pos, radius, receivers=torch.arange(nf))
+    i, j = nbrs.i, nbrs.j
+    pair = (i < nf) & (j >= nf)
+    if not bool(pair.any()):
+        return None, None, None
+    i, j = i[pair], j[pair]
+    d = (pos[i] - pos[j]).norm(dim=1)
+    m = int(d.argmin())
+    return float(d[m]), int(i[m]), int(j[m]) - nf
 
 
 # bytes a particle needs in a step (state, pairs with their kernel gradients and CSR matrices,

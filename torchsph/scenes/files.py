@@ -160,6 +160,41 @@ def _shape(ctx, item, where, dim, h, walls: bool):
     return pts, vel
 
 
+def _shape_count(item, dim, h, walls: bool) -> float:
+    """About how many particles a shape of the file makes (0 where it is malformed: building it
+    then says what is wrong): volumes / h^d for fluid, surfaces / h^(d-1) for walls."""
+    try:
+        (kind,) = [k for k in ("box", "tank", "sphere") if k in item]
+        spec = item[kind]
+        if kind == "sphere":
+            r = float(spec["radius"])
+            if walls:
+                return (2 * math.pi * r if dim == 2 else 4 * math.pi * r * r) / h ** (dim - 1)
+            return (math.pi * r * r if dim == 2 else 4 / 3 * math.pi * r**3) / h**dim
+        size = [max(float(b) - float(a), 0.0) for a, b in zip(spec["lower"], spec["upper"])]
+        if not walls:
+            return math.prod(s / h for s in size)
+        # every face of the box, as if none were open
+        return sum(2 * math.prod(size[:a] + size[a + 1:]) for a in range(dim)) / h ** (dim - 1)
+    except (KeyError, TypeError, ValueError, OverflowError):
+        return 0.0
+
+
+def _check_size(ctx, data, dim, h) -> None:
+    """Refuse, before building any particle, a file whose particles would not fit in memory."""
+    from . import BYTES_PER_PARTICLE, _available_memory
+
+    items = [(item, False) for item in data["fluid"]] + [(item, True) for item in (data.get("walls") or [])
+                                                          if isinstance(data.get("walls"), list)]
+    n = sum(_shape_count(item, dim, h, walls) for item, walls in items if isinstance(item, dict))
+    need, have = n * BYTES_PER_PARTICLE[dim], _available_memory()
+    if need > have:
+        fit = h * (need / have) ** (1.0 / dim)
+        raise ctx.err("spacing", f"at spacing {h:g} the shapes would make about {n:.2g} particles and need about "
+                                 f"{need / 2**30:.3g} GiB; this machine has {have / 2**30:.3g} GiB available: use a "
+                                 f"spacing of at least {fit:.3g}, or smaller shapes")
+
+
 def _forces(ctx, items, dim):
     if not isinstance(items, list):
         raise ctx.err("forces", "must be a list of {name: {parameters}}")
@@ -215,6 +250,7 @@ def scene_from_dict(data: Dict[str, Any], path: str = "<scene>") -> Scene:
         h = ctx.num(data["spacing"], "spacing")
         if not isinstance(data["fluid"], list) or not data["fluid"]:
             raise ctx.err("fluid", "must be a non-empty list of shapes (box, sphere)")
+        _check_size(ctx, data, dim, h)
         parts = [_shape(ctx, item, f"fluid[{k}]", dim, h, walls=False) for k, item in enumerate(data["fluid"])]
         fluid = torch.cat([p for p, _ in parts])
         vel = torch.cat([v for _, v in parts])
@@ -273,7 +309,12 @@ def scene_from_dict(data: Dict[str, Any], path: str = "<scene>") -> Scene:
 def load_scene(path: str) -> Scene:
     """The scene described by a YAML (``.yaml``, ``.yml``) or JSON (``.json``) file; errors are
     :class:`SceneFileError` (a ``ValueError``) naming the key and the fix."""
-    return scene_from_dict(_read(path), path)
+    scene = scene_from_dict(_read(path), path)
+    try:
+        scene.check()
+    except ValueError as exc:
+        raise SceneFileError(f"{path}: {exc}") from None
+    return scene
 
 
 def _force_entry(force) -> dict:
