@@ -110,7 +110,7 @@ def test_the_overlap_check_measures_the_distance_to_the_nearest_wall_particle():
     from torchsph.scenes import OVERLAP
 
     outcomes = set()
-    for offset in (0.2, 0.45, 0.49, 0.51, 0.55, 0.8, 1.0):
+    for offset in (0.2, 0.45, 0.7, 0.74, 0.76, 0.8, 1.0):
         s = make_scene("hydrostatic", depth=0.3, width=0.3, spacing=0.05)
         s.fluid_pos[0] = s.boundary_pos[s.boundary_pos[:, 1].argmax()] + torch.tensor([0.3, offset]) * s.spacing
         d = torch.cdist(s.fluid_pos, s.boundary_pos).min().item() / s.spacing

@@ -224,10 +224,11 @@ def make_scene(name: str, **params) -> Scene:
     return scene
 
 
-# a fluid particle nearer than this many spacings to a wall particle is an overlap (Scene.check):
-# the scenes start 1.1 spacings from the walls (rest_wall_gap), a wall reaching through the fluid
-# leaves particles at any distance down to 0
-OVERLAP = 0.5
+# a fluid particle nearer than this many spacings to a wall particle is an overlap (Scene.check),
+# the distance the wall constraint keeps fluid at (Simulation's wall_distance): the scenes start
+# 1.1 spacings from the walls (rest_wall_gap), and a fluid lattice that reaches through a wall of
+# the same spacing has particles within sqrt(2)/2 = 0.71 spacings of a wall particle
+OVERLAP = 0.75
 
 
 def _fmt(x: torch.Tensor) -> str:
