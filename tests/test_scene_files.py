@@ -92,9 +92,42 @@ def test_run_a_scene_file_from_the_command_line(tmp_path):
     out = subprocess.run([sys.executable, "-m", "torchsph", "run", "tank.json", "--t-end", "0.02", "--out", "o",
                           "--quiet", "--no-tensorboard"], capture_output=True, text=True, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
-    bad = subprocess.run([sys.executable, "-m", "torchsph", "run", "tank.json", "--t-end", "0.02", "--out", "p",
-                          "--set", "depth=1"], capture_output=True, text=True, cwd=tmp_path)
-    assert bad.returncode == 2 and "do not apply to a scene file" in bad.stderr
+
+
+
+def test_spacing_and_parameters_override_a_scene_file_as_they_do_a_scene(tmp_path):
+    """``--spacing`` and ``--set`` reach a file's base scene, also the forces and time step a dump
+    spells out (they follow the parameters); a file of shapes takes its own top-level keys."""
+    from torchsph.scenes.files import apply_overrides
+
+    (tmp_path / "tank.json").write_text(to_text(dump_scene("hydrostatic", spacing=0.1), "json"))
+    for params in ({"spacing": 0.05}, {"depth": 1.0, "g": 5.0}):
+        got = load_scene(str(tmp_path / "tank.json"), **params)
+        want = make_scene("hydrostatic", **{"spacing": 0.1, **params})
+        assert torch.equal(got.fluid_pos, want.fluid_pos) and got.dt == want.dt
+        assert [f.g for f in got.forces] == [f.g for f in want.forces]
+    assert load_scene(str(tmp_path / "tank.json"), on_exit="remove").on_exit == "remove"
+    shapes = {"dim": 2, "spacing": 0.1, "fluid": [{"box": {"lower": [0, 0], "upper": [0.5, 0.5]}}]}
+    assert scene_from_dict(apply_overrides(shapes, "s.json", {"spacing": 0.05}), "s.json").num_fluid == 100
+    with pytest.raises(SceneFileError, match="--set depth does not apply to the scene file s.json"):
+        apply_overrides(shapes, "s.json", {"depth": 1.0})
+    with pytest.raises(SceneFileError, match="--set on_exit=remove"):
+        apply_overrides(shapes, "s.json", {"remove_outside": True})
+    out = subprocess.run([sys.executable, "-m", "torchsph", "run", "tank.json", "--t-end", "0.02", "--out", "p",
+                          "--spacing", "0.05", "--quiet", "--no-tensorboard"], capture_output=True, text=True,
+                         cwd=tmp_path)
+    assert out.returncode == 0 and "spacing 0.05 m" in out.stderr, out.stderr
+
+
+def test_a_splash_from_a_scene_file_names_the_fix_that_applies_to_files():
+    from torchsph.boundary import removal_hint
+
+    data = {"dim": 2, "spacing": 0.1, "fluid": [{"box": {"lower": [0, 0], "upper": [0.5, 0.5]}}]}
+    scene = scene_from_dict(data, "s.yaml")
+    scene.source_file = "s.yaml"
+    assert removal_hint(scene) == "on_exit: remove in s.yaml, or --set on_exit=remove"
+    assert "remove_outside=true" in removal_hint(make_scene("dam_break_2d", spacing=0.1))
+    assert removal_hint(make_scene("hydrostatic", spacing=0.1)) == "Simulation(..., on_exit='remove')"
 
 
 def test_the_python_example_of_docs_scenes_runs():

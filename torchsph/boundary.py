@@ -60,8 +60,17 @@ def exit_error(state, out: torch.Tensor, on_exit: List[str], scenes, t: float, s
         f"[{', '.join(f'{x:g}' for x in dom.lower)}] - [{', '.join(f'{x:g}' for x in dom.upper)}] at t = {t:.6g} s "
         f"(step {step}), position {[round(float(x), 6) for x in state.pos[k]]} "
         f"({len(idx)} particles outside); reduce dt, or let the scene remove such particles "
-        "(e.g. remove_outside=true)"
+        f"({removal_hint(scenes[b])})"
     )
+
+
+def removal_hint(scene) -> str:
+    """How to make ``scene`` remove the fluid that leaves its domain, where it came from."""
+    if scene.source_file is not None:
+        return f"on_exit: remove in {scene.source_file}, or --set on_exit=remove"
+    if "remove_outside" in scene.params:
+        return "--set remove_outside=true, or Simulation(..., on_exit='remove')"
+    return "Simulation(..., on_exit='remove')"
 
 
 # ----------------------------------------------------------------------------- wall motion

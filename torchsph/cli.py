@@ -291,6 +291,8 @@ def _main(argv=None) -> int:
         solver = {k[len("solver."):]: v for k, v in sets.items() if k.startswith("solver.")}
         params = {k: v for k, v in sets.items() if not k.startswith("solver.")}
         if args.spacing is not None:
+            if "spacing" in params and params["spacing"] != args.spacing:
+                raise ValueError(f"--spacing {args.spacing:g} and --set spacing={params['spacing']} disagree; give one")
             params["spacing"] = args.spacing
         check_device(args.device)
         if not (math.isfinite(args.t_end) and args.t_end > 0):
@@ -304,10 +306,7 @@ def _main(argv=None) -> int:
         if args.scene.endswith((".yaml", ".yml", ".json")):
             from .scenes import load_scene
 
-            if params:
-                raise ValueError(f"--set {', '.join(sorted(params))} and --spacing do not apply to a scene file; "
-                                 f"edit {args.scene} (solver.FIELD settings do apply)")
-            scene = load_scene(args.scene)
+            scene = load_scene(args.scene, **params)
         else:
             scene = make_scene(args.scene, **params)
         # everything is checked before anything is written: a refused command leaves no folder

@@ -55,6 +55,7 @@ class Scene:
     # prescribed wall motion: (mask [Nb] bool of the moving wall particles, a boundary.WallMotion)
     wall_motions: list = field(default_factory=list)
     solver: dict = field(default_factory=dict)  # solver settings the scene asks for (SolverConfig fields)
+    source_file: Optional[str] = None  # the scene file it was read from (None: built in Python)
 
     def __post_init__(self):
         self.fluid_pos, self.fluid_vel, self.boundary_pos = self._arrays()

@@ -306,10 +306,54 @@ def scene_from_dict(data: Dict[str, Any], path: str = "<scene>") -> Scene:
     return scene
 
 
-def load_scene(path: str) -> Scene:
-    """The scene described by a YAML (``.yaml``, ``.yml``) or JSON (``.json``) file; errors are
-    :class:`SceneFileError` (a ``ValueError``) naming the key and the fix."""
-    scene = scene_from_dict(_read(path), path)
+# the top-level keys of a file that an override (``--set KEY=VALUE``) may replace
+OVERRIDABLE = ("spacing", "rho0", "on_exit", "clamp_pressure", "name")
+
+
+def apply_overrides(data: dict, path: str, overrides: dict) -> dict:
+    """``data`` with ``overrides`` (``torchsph run FILE --spacing/--set``) applied: a file with a
+    base scene passes them to the base scene's parameters (``on_exit`` stays the file's own key);
+    a file of shapes takes its own top-level keys (``OVERRIDABLE``)."""
+    data = dict(data)
+    if "base" in data and set(overrides) - {"on_exit"}:
+        _drop_derived(data)
+    for key, value in overrides.items():
+        if "base" in data and key != "on_exit":
+            base = dict(data["base"]) if isinstance(data["base"], dict) else data["base"]
+            if isinstance(base, dict):
+                base["params"] = {**(base.get("params") or {}), key: value}
+            data["base"] = base
+        elif key in OVERRIDABLE:
+            data[key] = value
+        else:
+            hint = " (for removing the fluid that leaves the domain: --set on_exit=remove)" if key == "remove_outside" else ""
+            raise SceneFileError(f"--set {key} does not apply to the scene file {path}: a file of shapes takes "
+                                 f"{', '.join(OVERRIDABLE)}{hint}; edit the file for the rest")
+    return data
+
+
+def _drop_derived(data: dict) -> None:
+    """Drop the keys of a base-scene file that only spell out what its base scene derives from
+    its parameters (as ``torchsph scenes --dump`` writes them: forces, clamping, time step), so
+    that an override of a parameter (the spacing, ``g``) reaches them; keys edited by hand stay."""
+    base = data.get("base")
+    if not (isinstance(base, dict) and base.get("scene") in SCENES):
+        return
+    try:
+        derived = dump_scene(base["scene"], **(base.get("params") or {}))
+    except (ValueError, TypeError):
+        return  # building the scene says what is wrong
+    for key in ("forces", "time_step", "clamp_pressure"):
+        if key in data and json.dumps(data[key], sort_keys=True) == json.dumps(derived[key], sort_keys=True):
+            del data[key]
+
+
+def load_scene(path: str, **overrides) -> Scene:
+    """The scene described by a YAML (``.yaml``, ``.yml``) or JSON (``.json``) file, with
+    ``overrides`` (:func:`apply_overrides`); errors are :class:`SceneFileError` (a
+    ``ValueError``) naming the key and the fix."""
+    scene = scene_from_dict(apply_overrides(_read(path), path, overrides), path)
+    scene.source_file = path
     try:
         scene.check()
     except ValueError as exc:
