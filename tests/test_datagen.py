@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchsph.data import (FAMILIES, Family, GenerateConfig, TrajectoryDataset, generate, register_family,
+from torchsph.data import (FAMILIES, Family, GenerateConfig, TrajectoryDataset, collate, generate, register_family,
                            shard_path)
 
 h5py = pytest.importorskip("h5py")
@@ -42,6 +42,29 @@ def test_round_trip(tmp_path, fmt):
     fluid_type = {"lagrangebench": 0, "gns": 5, "native": 0}[fmt]
     assert ((kind.numpy() == fluid_type) == (sh["kind"] == 0)).all()
     assert window.dtype == torch.float32 and window.shape == (2, sh["kind"].shape[0], 2)
+
+
+def test_a_dataloader_batches_trajectories_of_different_sizes_with_collate(tmp_path):
+    """The oracle: each item of the batch, cut out of the batched tensors by its batch index."""
+    cfg, out, _ = make(tmp_path, format="native")
+    ds = TrajectoryDataset(out, "train", input_seq_length=2)
+    sizes = sorted(ds[i][1].shape[0] for i in range(len(ds)))
+    assert len(set(sizes)) > 1  # the family samples the column's size
+    seen = 0
+    for window, target, kind, batch in torch.utils.data.DataLoader(ds, batch_size=4, collate_fn=collate):
+        assert window.shape[1] == target.shape[0] == kind.shape[0] == batch.shape[0]
+        assert torch.all(batch[1:] >= batch[:-1])
+        for k in range(int(batch.max()) + 1):
+            w, t, c = ds[seen + k]
+            rows = batch == k
+            assert torch.equal(window[:, rows], w) and torch.equal(target[rows], t) and torch.equal(kind[rows], c)
+        seen += int(batch.max()) + 1
+    assert seen == len(ds)
+    shuffled = [int(n) for *_, batch in torch.utils.data.DataLoader(ds, batch_size=4, shuffle=True, collate_fn=collate)
+                for n in torch.bincount(batch)]
+    assert sorted(shuffled) == sizes
+    with pytest.raises(ValueError, match="at least one item"):
+        collate([])
 
 
 def test_lagrangebench_layout_and_metadata(tmp_path):

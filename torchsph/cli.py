@@ -98,7 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the pressure a wall sample carries: akinci (p_b = 0, default) or mirror (p_b = p_i); "
                           "docs/solver.md")
     run.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
-    run.add_argument("--dtype", default="float64", choices=["float32", "float64"])
+    run.add_argument("--dtype", default="float64", choices=["float32", "float64"],
+                     help="floating precision of the particle state and solver (default float64)")
     run.add_argument("--frame-dt", type=float,
                      help="write trajectory.npz with the first state at or after every F seconds (the step "
                           "is not changed; trajectory.npz's t says when each frame is)")
@@ -118,10 +119,11 @@ def build_parser() -> argparse.ArgumentParser:
     tb = run.add_argument_group("TensorBoard (on by default: OUT/tensorboard; view with tensorboard --logdir OUT)")
     tb.add_argument("--tensorboard", metavar="DIR", help="event folder (default OUT/tensorboard)")
     tb.add_argument("--no-tensorboard", action="store_true", help="write no events")
-    tb.add_argument("--scalars-every", type=int, default=1, help="steps between scalar records (0: off)")
-    tb.add_argument("--histograms-every", type=int, default=50, help="steps between histograms (0: off)")
-    tb.add_argument("--images-every", type=int, default=50, help="steps between flow pictures (0: off)")
-    tb.add_argument("--history-every", type=int, default=50, help="steps between convergence curves (0: off)")
+    tb.add_argument("--scalars-every", type=int, default=1, help="steps between scalar records (0: off; default 1)")
+    tb.add_argument("--histograms-every", type=int, default=50, help="steps between histograms (0: off; default 50)")
+    tb.add_argument("--images-every", type=int, default=50, help="steps between flow pictures (0: off; default 50)")
+    tb.add_argument("--history-every", type=int, default=50,
+                    help="steps between convergence curves (0: off; default 50)")
     tb.add_argument("--png", action="store_true", help="also save the pictures as PNG files in OUT/images")
     scenes = sub.add_parser("scenes", help="list the scenes and their parameters, or write one as a scene file")
     scenes.add_argument("--dump", metavar="NAME", help="print scene NAME in the scene-file format (docs/scenes.md)")
@@ -142,11 +144,13 @@ def build_parser() -> argparse.ArgumentParser:
     from .data import FAMILIES, FORMATS
 
     gen = sub.add_parser("generate", help="training data for learned simulators (LagrangeBench, GNS or native)",
-                         description="Families are scenes with sampled parameters (`torchsph generate --help`); "
-                                     "they are not the scenes of `torchsph run`, which are listed by `torchsph scenes`.",
+                         description=f"Families are scenes with sampled parameters ({', '.join(sorted(FAMILIES))}; "
+                                     "docs/datasets.md); they are not the scenes of `torchsph run`, which "
+                                     "`torchsph scenes` lists.",
                          formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     gen.add_argument("family", help=f"scene family: {', '.join(sorted(FAMILIES))}")
-    gen.add_argument("--out", required=True, help="output folder (rerun the same command to resume)")
+    gen.add_argument("--out", required=True, default=argparse.SUPPRESS,
+                     help="output folder, required (rerun the same command to resume)")
     gen.add_argument("--train", type=int, default=10, help="training trajectories")
     gen.add_argument("--valid", type=int, default=2, help="validation trajectories")
     gen.add_argument("--test", type=int, default=2, help="test trajectories")
@@ -278,6 +282,10 @@ def _main(argv=None) -> int:
             return _stopped(exc, args.out, "rerun the same command to resume into")
         except (ValueError, RuntimeError) as exc:
             print(f"torchsph: error: {exc}", file=sys.stderr)
+            return 2
+        except OSError as exc:
+            print(f"torchsph: error: cannot write {exc.filename or args.out}: {exc.strerror}; choose a writable --out",
+                  file=sys.stderr)
             return 2
         if summary is not None:  # rank 0
             print(f"done: kept {summary['kept']}, quarantined {len(summary['quarantined'])}, "

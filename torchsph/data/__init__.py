@@ -15,7 +15,7 @@ a writer and a reader per format) and ``dataset`` (:class:`TrajectoryDataset`).
 """
 
 from .config import SPLITS, GenerateConfig, trajectory_rng
-from .dataset import TrajectoryDataset
+from .dataset import TrajectoryDataset, collate
 from .families import FAMILIES, Family, register_family
 from .formats import FORMAT_REGISTRY, FORMATS, TYPES, Format, get_format
 from .generation import assemble, generate
@@ -35,6 +35,7 @@ __all__ = [
     "TYPES",
     "TrajectoryDataset",
     "assemble",
+    "collate",
     "generate",
     "get_format",
     "load_shard",

@@ -48,8 +48,11 @@ class GenerateConfig:
                 raise ValueError(f"--{name} must be >= 0, got {getattr(self, name)}")
         if self.train + self.valid + self.test == 0:
             raise ValueError("nothing to generate: give --train, --valid or --test > 0")
-        if self.frames < 2 or self.write_every < 1 or self.batch < 1:
-            raise ValueError("need frames >= 2, write_every >= 1 and batch >= 1")
+        for name, least, why in (("frames", 2, "a trajectory needs an input and a target frame"),
+                                 ("write_every", 1, "solver steps between stored frames"),
+                                 ("batch", 1, "trajectories simulated at once")):
+            if getattr(self, name) < least:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= {least} ({why}), got {getattr(self, name)}")
         check_positive("dt", self.dt)
         if self.relax_steps < 0:
             raise ValueError(f"--relax-steps must be >= 0, got {self.relax_steps}")

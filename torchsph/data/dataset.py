@@ -17,7 +17,8 @@ from .formats import get_format
 class TrajectoryDataset(torch.utils.data.Dataset):
     """Training windows from a generated dataset (any format), like LagrangeBench's loader:
     item = (positions of ``input_seq_length`` frames ``[S, N, d]``, target position of the next
-    frame ``[N, d]``, particle types ``[N]``)."""
+    frame ``[N, d]``, particle types ``[N]``). Trajectories may differ in ``N``: batch them with
+    ``DataLoader(ds, batch_size=B, collate_fn=collate)``."""
 
     def __init__(self, root: str, split: str = "train", input_seq_length: int = 6, format: Optional[str] = None):
         check_choice("split", split, SPLITS)
@@ -41,3 +42,15 @@ class TrajectoryDataset(torch.utils.data.Dataset):
         target = pos[s + self.input_seq_length]
         return torch.from_numpy(np.ascontiguousarray(window)), torch.from_numpy(np.ascontiguousarray(target)), \
             torch.from_numpy(np.asarray(kind))
+
+
+def collate(items):
+    """Batch windows of different particle counts PyG-style, along the particle axis:
+    ``(window [S, sum N, d], target [sum N, d], kind [sum N], batch [sum N])`` with ``batch``
+    the index of the item each particle came from (sorted), the layout of a batch of scenes in
+    :class:`torchsph.Simulation`. For ``torch.utils.data.DataLoader(..., collate_fn=collate)``."""
+    if not items:
+        raise ValueError("collate needs at least one item")
+    windows, targets, kinds = zip(*items)
+    batch = torch.cat([torch.full((t.shape[0],), k, dtype=torch.long) for k, t in enumerate(targets)])
+    return torch.cat(windows, dim=1), torch.cat(targets), torch.cat(kinds), batch

@@ -29,9 +29,12 @@ class Manifest:
         if os.path.exists(self.path):
             old = json.load(open(self.path))
             if old.get("config_hash") != cfg.hash():
+                mine, theirs = self.data["config"], old.get("config", {})
+                changed = [f"--{k.replace('_', '-')} {theirs.get(k)!r} -> {mine[k]!r}" for k in mine
+                           if k not in ("batch", "device", "format") and theirs.get(k) != mine[k]]
                 raise ValueError(
-                    f"{out} holds data of another configuration (hash {old.get('config_hash')} != {cfg.hash()}); "
-                    "use another --out or delete it"
+                    f"{out} holds data made with other settings ({', '.join(changed) or 'an older torchsph'}); "
+                    "rerun with its settings to resume it, or use another --out"
                 )
             self.data["completed"] = old.get("completed", {})
             self.data["quarantined"] = old.get("quarantined", [])

@@ -34,6 +34,9 @@ def _stamp(img: np.ndarray, text: str) -> np.ndarray:
 
 def _writer(out: str, fps: float):
     ext = os.path.splitext(out)[1].lower()
+    if ext and ext not in (".mp4", ".gif") and not os.path.isdir(out):
+        raise ValueError(f"cannot write {out}: movies are .mp4 or .gif; give one of those, or a folder name "
+                         "without an extension for PNG frames")
     if ext not in (".mp4", ".gif"):
         return None
     try:
@@ -72,13 +75,16 @@ def render_run(run_dir: str, out: str, *, field: str = "speed", fps: float = 10.
         raise ValueError(f"cannot write PNG frames to {out}: it is a file; give a folder or a .mp4 / .gif name")
     with np.load(path) as npz:
         z = {k: npz[k] for k in npz.files}
+    dim = z["pos"].shape[-1]
+    if dim == 2 and axis != 2:
+        raise ValueError(f"--axis {axis} projects a 3D run; this run is 2D (drop --axis)")
     n = len(z["t"])
     vals = [_values(z, k, field) for k in range(n)]
     finite = np.concatenate([v[np.isfinite(v)] for v in vals]) if n else np.zeros(1)
     vmin = 0.0 if field == "speed" else float(finite.min())
     vmax = max(float(finite.max()), vmin + 1e-12)
     walls = z["boundary_pos"]
-    lo, hi = frame_box(z["box"][0], z["box"][1], walls, float(z["spacing"]))
+    lo, hi = frame_box(z["box"][0], z["box"][1], walls, float(z["spacing"]), z["pos"])
     bar = Progress(n, enabled=progress, label="render ", unit="frames")
     tmp = None
     if make is None:
@@ -87,6 +93,10 @@ def render_run(run_dir: str, out: str, *, field: str = "speed", fps: float = 10.
     else:
         root, ext = os.path.splitext(out)
         tmp = f"{root}.tmp{ext}"
+        try:  # the GIF writer opens its file only when it closes: try it here, before any frame is drawn
+            open(tmp, "wb").close()
+        except OSError as exc:
+            raise ValueError(f"cannot write {out}: {exc.strerror}; choose another --out") from None
         writer = make(tmp)
     try:
         for k in range(n):

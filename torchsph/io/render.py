@@ -110,12 +110,20 @@ def render_particles(
     return img
 
 
-def frame_box(lower, upper, walls: np.ndarray, spacing: float):
-    """The box to draw: around the walls (one spacing out) where there are any, else the domain
-    ``[lower, upper]`` (larger: it holds room for splashes)."""
-    if len(walls):
-        return list(walls.min(0) - spacing), list(walls.max(0) + spacing)
-    return list(lower), list(upper)
+def frame_box(lower, upper, walls: np.ndarray, spacing: float, fluid: np.ndarray = None):
+    """The box to draw: around the walls and the fluid of every frame (``fluid``, ``[F, N, d]``
+    or ``[N, d]``; one spacing out), so that a splash over the walls is drawn; without walls,
+    the domain ``[lower, upper]`` (it holds room for splashes)."""
+    if not len(walls):
+        return list(lower), list(upper)
+    pts = [walls]
+    if fluid is not None:
+        f = np.asarray(fluid).reshape(-1, walls.shape[1])
+        f = f[np.isfinite(f).all(1)]
+        if len(f):
+            pts.append(f)
+    allp = np.concatenate(pts)
+    return list(allp.min(0) - spacing), list(allp.max(0) + spacing)
 
 
 def with_colorbar(img: np.ndarray, vmax: float, vmin: float = 0.0, unit: str = "m/s") -> np.ndarray:
@@ -127,10 +135,15 @@ def with_colorbar(img: np.ndarray, vmax: float, vmin: float = 0.0, unit: str = "
     try:  # label the bar's top with vmax when Pillow has its default font
         from PIL import Image, ImageDraw
 
-        pil = Image.fromarray(np.concatenate([out, np.full((h, 70, 3), 255, dtype=np.uint8)], axis=1))
+        top, bottom = f"{vmax:.3g}", f"{vmin:.3g}"
+        probe = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+        room = 4 + max(probe.textlength(text) for text in (top, bottom, unit))
+        pil = Image.fromarray(np.concatenate([out, np.full((h, int(room), 3), 255, dtype=np.uint8)], axis=1))
         draw = ImageDraw.Draw(pil)
-        draw.text((out.shape[1] + 2, 0), f"{vmax:.3g} {unit}", fill=(0, 0, 0))
-        draw.text((out.shape[1] + 2, h - 12), f"{vmin:.3g}", fill=(0, 0, 0))
+        # the value at the top, its unit on the line below (a label as wide as it needs)
+        draw.text((out.shape[1] + 2, 0), top, fill=(0, 0, 0))
+        draw.text((out.shape[1] + 2, 12), unit, fill=(0, 0, 0))
+        draw.text((out.shape[1] + 2, h - 12), bottom, fill=(0, 0, 0))
         return np.asarray(pil)
     except Exception:  # no font: the bar alone
         return out

@@ -148,8 +148,12 @@ def _shear_wave(L, v0, spacing, dt, viscosity, clamp):
 )
 def _dam_break_2d(width, height, tank_length, tank_height, closed, spacing, wall_gap, g, cfl, remove_outside, offset,
                   viscosity, surface_tension):
+    if width > tank_length:
+        raise ValueError(f"parameter 'width' of scene 'dam_break_2d' ({width:g}) must not exceed tank_length "
+                         f"({tank_length:g}); give a wider tank (--set tank_length=...) or a narrower column")
     if not 0 <= offset <= tank_length - width:
-        raise ValueError(f"parameter 'offset' of scene 'dam_break_2d' must lie in [0, tank_length - width], got {offset}")
+        raise ValueError(f"parameter 'offset' of scene 'dam_break_2d' must lie in [0, tank_length - width] "
+                         f"= [0, {tank_length - width:g}], got {offset:g}")
     scene = _tank(
         "dam_break_2d", {}, 2, (tank_length, tank_height), (width, height), spacing, wall_gap, closed,
         gravity(2, g, up=UP) + _physics(viscosity, surface_tension), cfl=cfl, dt_max=_wave_dt(spacing, height, g),
