@@ -134,3 +134,100 @@ def test_the_command_line_runs_or_gives_a_one_line_error(tmp_path_factory, t_end
     assert "Traceback" not in text
     if rc == 2:
         assert text.strip().splitlines()[-1].startswith(("torchsph: error:", "usage:", "torchsph run: error:")), text
+
+
+VALUES = st.one_of(NUMBERS, st.lists(NUMBERS, max_size=4), st.text(max_size=3), st.none(),
+                   st.dictionaries(st.sampled_from(["lower", "upper", "center", "radius", "open"]), NUMBERS, max_size=2))
+
+
+@st.composite
+def scene_files(draw):
+    """A scene file of shapes with one entry perturbed: a wrong type, a number where a list
+    belongs, a shape outside the domain or through the walls, an unknown key."""
+    data = {"dim": 2, "spacing": 0.1,
+            "fluid": [{"box": {"lower": [0.1, 0.1], "upper": [0.5, 0.5]}}],
+            "walls": [{"tank": {"lower": [0.0, 0.0], "upper": [1.0, 1.0], "open": ["top"]}}]}
+    where = draw(st.sampled_from(["dim", "spacing", "fluid", "fluid.box", "fluid.box.lower", "fluid.sphere",
+                                  "walls", "walls.tank.upper", "domain", "rho0", "on_exit", "time_step", "bogus",
+                                  "forces", "clamp_pressure"]))
+    value = draw(VALUES)
+    if where == "fluid.box":
+        data["fluid"][0]["box"] = value
+    elif where == "fluid.box.lower":
+        data["fluid"][0]["box"]["lower"] = value
+    elif where == "fluid.sphere":
+        data["fluid"].append({"sphere": {"center": value, "radius": draw(NUMBERS)}})
+    elif where == "walls.tank.upper":
+        data["walls"][0]["tank"]["upper"] = value
+    elif where == "domain":
+        data["domain"] = {"lower": [0.0, 0.0], "upper": value}
+    else:
+        data[where] = value
+    return data
+
+
+@FUZZ
+@given(data=scene_files())
+def test_scene_files_load_or_give_a_one_line_error(data):
+    """Every perturbed scene file loads into a scene that can start, or is refused with a
+    one-line SceneFileError naming the file (never another exception)."""
+    import json as _json
+    import tempfile
+
+    from torchsph.scenes.files import SceneFileError, load_scene
+
+    with tempfile.TemporaryDirectory() as d:
+        path = f"{d}/s.json"
+        with open(path, "w") as f:
+            _json.dump(data, f, allow_nan=True)
+        try:
+            scene = load_scene(path)
+        except SceneFileError as exc:
+            assert str(exc).startswith(path) and "\n" not in str(exc).strip(), str(exc)
+            return
+    Simulation(scene)  # what loads also passes the start checks
+
+
+@FUZZ
+@given(op=st.sampled_from(["density", "pressure_acceleration", "density_rate", "velocity_gradient"]),
+       what=st.sampled_from(["mass", "rho", "p", "vel", "kernel_dim", "kernel_h"]),
+       form=st.sampled_from(["short", "scalar", "list", "float32", "int", "ok"]))
+def test_ops_functions_compute_or_give_a_one_line_error(op, what, form):
+    """The ``ops`` building blocks with one input of the wrong length, type, dtype or a kernel
+    that does not fit the neighbour list: a one-line ValueError or TypeError, or (inputs that
+    fit) the same numbers as with the correct inputs."""
+    from torchsph import get_kernel, ops
+
+    torch.manual_seed(0)
+    n = 60
+    pos = torch.rand(n, 2, dtype=torch.float64)
+    kernel = get_kernel("cubic_spline", dim=2, h=0.1)
+    nbrs = find_neighbors(pos, kernel.support)
+    good = {"mass": torch.full((n,), 0.01, dtype=torch.float64), "rho": torch.full((n,), 1000.0, dtype=torch.float64),
+            "p": torch.rand(n, dtype=torch.float64), "vel": torch.rand(n, 2, dtype=torch.float64)}
+    gradW = ops.kernel_gradients(nbrs, kernel)
+
+    def call(args, k):
+        if op == "density":
+            return ops.density(nbrs, args["mass"], k)
+        if op == "pressure_acceleration":
+            return ops.pressure_acceleration(nbrs, args["mass"], args["rho"], args["p"], gradW)
+        if op == "density_rate":
+            return ops.density_rate(nbrs, args["mass"], args["vel"], gradW)
+        return ops.velocity_gradient(nbrs, args["mass"], args["rho"], args["vel"], gradW)
+
+    args, k = dict(good), kernel
+    if what == "kernel_dim":
+        k = get_kernel("cubic_spline", dim=3, h=0.1) if form != "ok" else kernel
+    elif what == "kernel_h":
+        k = get_kernel("cubic_spline", dim=2, h=0.2) if form != "ok" else kernel
+    elif form != "ok":
+        v = good[what]
+        args[what] = {"short": v[:-1], "scalar": 0.5, "list": v.tolist(), "float32": v.float(),
+                      "int": v.long()}[form]
+    try:
+        got = call(args, k)
+    except (ValueError, TypeError) as exc:
+        assert str(exc) and "\n" not in str(exc), str(exc)
+        return
+    torch.testing.assert_close(got, call(good, kernel), rtol=0, atol=0)

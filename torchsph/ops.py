@@ -62,6 +62,9 @@ def _check(nbrs: Neighbors, kernel: Optional[Kernel] = None, gradW=None, **per_p
         if value.dim() == 0 or value.shape[0] != nbrs.num_nodes:
             raise ValueError(f"{name} has shape {list(value.shape)}, but the neighbour list has {nbrs.num_nodes} "
                              f"particles: give one entry per particle")
+        if not value.is_floating_point() and name != "weight":
+            raise ValueError(f"{name} is {str(value.dtype).replace('torch.', '')}; it must be floating like the "
+                             f"positions: {name}.to({dtype})")
         if value.is_floating_point() and value.dtype != dtype:
             raise ValueError(f"{name} is {str(value.dtype).replace('torch.', '')} but the positions are "
                              f"{str(dtype).replace('torch.', '')}; convert one of them (e.g. {name}.to({dtype}))")
