@@ -239,13 +239,14 @@ def test_bad_config():
         GenerateConfig(family="dambreak")
     with pytest.raises(ValueError, match="unknown format 'hdf'"):
         GenerateConfig(family="dam_break_2d", format="hdf")
-    with pytest.raises(ValueError, match="frames >= 2"):
-        GenerateConfig(family="dam_break_2d", frames=1)
+    for flag, value, least in (("frames", 1, 2), ("write_every", 0, 1), ("batch", 0, 1)):
+        with pytest.raises(ValueError, match=f"--{flag.replace('_', '-')} must be >= {least}"):
+            GenerateConfig(family="dam_break_2d", **{flag: value})
 
 
 def test_other_configuration_in_the_same_folder_is_refused(tmp_path):
     make(tmp_path)
-    with pytest.raises(ValueError, match="another configuration"):
+    with pytest.raises(ValueError, match="made with other settings \\(--seed 0 -> 1\\)"):
         make(tmp_path, seed=1)
 
 

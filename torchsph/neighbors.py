@@ -298,10 +298,7 @@ def _cell_list(pos, radius, batch, domain, receivers=None, *, sub: int = 2, max_
         j = grid.perm.index_select(0, sorted_j.index_select(0, keep))
         not_self = (i != j).nonzero().squeeze(1)
         i, j = i.index_select(0, not_self), j.index_select(0, not_self)
-        r_ij = pos.index_select(0, i) - pos.index_select(0, j)
-        if domain is not None and domain.any_periodic:
-            r_ij = domain.displacement(r_ij, torch.zeros_like(r_ij))
-        parts.append(Neighbors(i, j, r_ij, r_ij.square().sum(1).sqrt(), n, radius))
+        parts.append(Neighbors(i, j, *_pair_vectors(pos, i, j, domain), n, radius))
     return _concat(parts, n, d, radius, pos)
 
 
@@ -391,7 +388,18 @@ def _cell_list_compiled(pos, radius, batch, domain, receivers=None, *, sub: int 
         lib.tsph_free_hits(hits.data_ptr(), len(ranges))  # the lists of a fill pass that did not run
     if receivers is not None:
         counts = torch.zeros(n, dtype=torch.long).index_copy_(0, receivers, counts)
+    if torch.is_grad_enabled() and pos.requires_grad:  # the C loop keeps no graph: the same pairs' vectors in torch
+        r_ij, dist = _pair_vectors(pos, i, j, domain)
     return Neighbors(i, j, r_ij, dist, n, radius)._known(counts)
+
+
+def _pair_vectors(pos, i, j, domain):
+    """``(r_ij, |r_ij|)`` of the pairs ``(i, j)`` in torch (minimum image on periodic axes), so
+    that autograd reaches the positions."""
+    r_ij = pos.index_select(0, i) - pos.index_select(0, j)
+    if domain is not None and domain.any_periodic:
+        r_ij = domain.displacement(r_ij, torch.zeros_like(r_ij))
+    return r_ij, r_ij.square().sum(1).sqrt()
 
 
 _WARNED = []

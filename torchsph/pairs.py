@@ -222,6 +222,13 @@ class PairCSR:
         return self.mul(self._ones[key], values)
 
 
+def _keeps_pair_graph(nbrs: Neighbors, mass: torch.Tensor, gradW: Optional[torch.Tensor]) -> bool:
+    """Whether sums over these pairs must carry an autograd graph through per-pair values."""
+    if not torch.is_grad_enabled():
+        return False
+    return nbrs.r_ij.requires_grad or mass.requires_grad or (gradW is not None and gradW.requires_grad)
+
+
 class PairSums:
     """The sums of one step over its pair list: ``mass``-weighted sums of per-pair weights and
     of the kernel gradients, and the SPH operators built from them.
@@ -248,6 +255,12 @@ class PairSums:
             W, grad = kernel.values_and_gradients(nbrs.r_ij, nbrs.distance, compiled=compiled)
             self._W = (kernel, W)
             gradW = grad if gradW is None else gradW
+        if backend == "csr" and _keeps_pair_graph(nbrs, mass, gradW):
+            # torch's sparse CSR product back-propagates into the matrix values as if the column
+            # indices of each row were sorted, which a neighbour list's are not: where autograd
+            # must reach the per-pair values (positions or masses that require grad), the scatter
+            # sums, which it differentiates exactly (tests/test_gradients.py)
+            backend, csr = "scatter", None
         self.nbrs, self.mass, self.gradW, self.backend = nbrs, mass, gradW, backend
         self.compiled = compiled
         self.i, self.j, self.n = nbrs.i, nbrs.j, nbrs.num_nodes

@@ -309,7 +309,7 @@ class Simulation:
         if self.fixed_dt is not None:
             return self.fixed_dt if self.dt_limit is None else min(self.fixed_dt, self.dt_limit)
         st = self.state
-        vmax = float(st.vel[st.fluid].norm(dim=1).max()) if bool(st.fluid.any()) else 0.0
+        vmax = float(st.vel[st.fluid].detach().norm(dim=1).max()) if bool(st.fluid.any()) else 0.0
         dt = min(self.dt_max, self.cfl * self.spacing / vmax) if vmax > 0 else self.dt_max
         return dt if self.dt_limit is None else min(dt, self.dt_limit)
 
@@ -330,7 +330,8 @@ class Simulation:
         for attempt in range(self.max_retries + 1):
             try:
                 info, solves = self._advance(dt)
-                reason = self._divergence(info, solves)
+                with torch.no_grad():  # a check of values, outside any graph
+                    reason = self._divergence(info, solves)
             except ParticleLeftDomain as exc:
                 info, reason = None, exc
             except BaseException:  # anything else: back to the start of the step, then raise
@@ -377,7 +378,8 @@ class Simulation:
             self.step_count += 1
             self._handle_exits()
         timer.ms["total"] = 1e3 * (time.perf_counter() - t_start)
-        return self._statistics(ctx, nbrs, update, timer.ms), update.infos
+        with torch.no_grad():  # statistics are numbers for the record: no graph, no grad warnings
+            return self._statistics(ctx, nbrs, update, timer.ms), update.infos
 
     def _snapshot(self):
         buf = self.buffers

@@ -1,0 +1,107 @@
+"""Gradients through simulation steps, against central finite differences (float64, small
+scenes, several steps, every source term, with walls and the free-surface clamp, and a fully
+periodic fluid). The map differentiated is the one computed: every solve runs a fixed number of
+iterations (``min_iter = max_iter``), so that it is smooth, and the start is perturbed off the
+resting lattice, where exact ties of the clamp (``max(p, 0)`` at ``p = 0``) would make it
+one-sided. The difference step is 1e-7 (roundoff stays near 1e-9 of the loss): the clamp's
+active set changes within a few 1e-6 of such a start, and a larger step crosses those kinks."""
+
+import warnings
+
+import pytest
+import torch
+
+from torchsph import Simulation, SolverConfig, make_scene
+from torchsph.pressure import SOURCE_TERMS
+
+FIXED = SolverConfig(min_iter=40, max_iter=40, tol_di=1e-14, tol_vd=1e-14, tol_ps=1e-14, solver="jacobi")
+SCENES = {"dam_break_2d": dict(spacing=0.1), "shear_wave": dict(spacing=0.1)}
+
+
+def _sim(scene, source, solver=FIXED, **kw):
+    return Simulation(make_scene(scene, **SCENES[scene]), source=source, dt=0.002, solver=solver,
+                      dtype=torch.float64, **kw)
+
+
+def _start(sim, seed=0):
+    """The scene's start moved off its lattice: on the lattice, pairs sit exactly at the kernel's
+    support, where a perturbation adds or drops them and so changes the neighbour counts that
+    the VD source's rule reads, a step of the map rather than a slope."""
+    g = torch.Generator().manual_seed(seed)
+    f = sim.state.fluid.unsqueeze(1).to(torch.float64)
+    vel = sim.state.vel + 0.05 * torch.randn(sim.state.vel.shape, generator=g, dtype=torch.float64) * f
+    pos = sim.state.pos + 0.02 * sim.spacing * torch.randn(sim.state.pos.shape, generator=g, dtype=torch.float64) * f
+    return pos, vel
+
+
+def _directional(scene, source, wrt, steps=4, solver=FIXED, eps=1e-7, **kw):
+    """``(autograd, central difference)`` of a random weighting of the final fluid positions and
+    velocities along a random direction of the initial ``wrt`` (``"vel"`` or ``"pos"``)."""
+    base = _sim(scene, source, solver, **kw)
+    pos0, vel0 = _start(base)
+    f = base.state.fluid
+    g = torch.Generator().manual_seed(1)
+    wp, wv = (torch.randn(pos0.shape, generator=g, dtype=torch.float64) for _ in range(2))
+    direction = torch.randn(pos0.shape, generator=g, dtype=torch.float64) * f.unsqueeze(1)
+    if wrt == "pos":
+        direction = direction * 0.01  # a small move of the particles (neighbour lists stay)
+
+    def loss(x):
+        sim = _sim(scene, source, solver, **kw)
+        pos, vel = (x, vel0) if wrt == "pos" else (pos0, x)
+        sim.state = sim.state.replace(pos=pos, vel=vel)
+        for _ in range(steps):
+            sim.step()
+        st = sim.state
+        return (st.pos[f] * wp[f]).sum() + (st.vel[f] * wv[f]).sum()
+
+    x0 = pos0 if wrt == "pos" else vel0
+    x = x0.clone().requires_grad_(True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "requires_grad to a scalar" warning from the statistics
+        (grad,) = torch.autograd.grad(loss(x), x)
+    with torch.no_grad():
+        fd = (loss(x0 + eps * direction) - loss(x0 - eps * direction)) / (2 * eps)
+    return float((grad * direction).sum()), float(fd)
+
+
+@pytest.mark.parametrize("source", sorted(SOURCE_TERMS))
+@pytest.mark.parametrize("scene", sorted(SCENES))
+@pytest.mark.parametrize("wrt", ["vel", "pos"])
+def test_gradients_through_steps_equal_finite_differences(scene, source, wrt):
+    ad, fd = _directional(scene, source, wrt)
+    assert ad == pytest.approx(fd, rel=1e-5, abs=1e-9)
+
+
+def test_gradients_through_conjugate_gradients_equal_finite_differences():
+    solver = SolverConfig(min_iter=30, max_iter=30, tol_di=1e-14, tol_vd=1e-14, tol_ps=1e-14, solver="cg")
+    ad, fd = _directional("dam_break_2d", "VD+PS", "vel", solver=solver)
+    assert ad == pytest.approx(fd, rel=1e-5)
+
+
+def test_the_compiled_loops_and_the_csr_sums_keep_the_graph():
+    """With a graph to keep, the step takes the paths autograd differentiates exactly: the same
+    gradient with the compiled loops and the CSR layout (the defaults) as with pure torch
+    scatter sums."""
+    from torchsph import _native
+
+    ad_default, _ = _directional("dam_break_2d", "DI", "pos", steps=3)
+    with _native.compiled_loops(False):
+        ad_plain, _ = _directional("dam_break_2d", "DI", "pos", steps=3, operator="scatter")
+    assert ad_default == pytest.approx(ad_plain, rel=1e-10)
+
+
+def test_torch_csr_products_back_propagate_as_if_columns_were_sorted():
+    """Why the CSR layout is not used where autograd must reach the pair values: a row whose
+    column indices are not sorted gets its values' gradients in sorted order."""
+    crow, col = torch.tensor([0, 2]), torch.tensor([1, 0])
+    values = torch.tensor([1.0, 2.0], dtype=torch.float64, requires_grad=True)
+    x = torch.tensor([[10.0], [20.0]], dtype=torch.float64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        A = torch.sparse_csr_tensor(crow, col, values, size=(1, 2), check_invariants=False)
+    (g,) = torch.autograd.grad(torch.sparse.mm(A, x).sum(), values)
+    exact = x[col, 0]  # d(sum_k v_k x_col[k]) / dv = x_col
+    if torch.equal(g, exact):
+        pytest.skip("this torch back-propagates CSR values in their own order; the scatter fallback is kept anyway")
+    assert torch.equal(g, x[col.sort().values, 0])
