@@ -6,6 +6,7 @@ resting lattice, where exact ties of the clamp (``max(p, 0)`` at ``p = 0``) woul
 one-sided. The difference step is 1e-7 (roundoff stays near 1e-9 of the loss): the clamp's
 active set changes within a few 1e-6 of such a start, and a larger step crosses those kinks."""
 
+import dataclasses
 import warnings
 
 import pytest
@@ -14,7 +15,11 @@ import torch
 from torchsph import Simulation, SolverConfig, make_scene
 from torchsph.pressure import SOURCE_TERMS
 
-FIXED = SolverConfig(min_iter=40, max_iter=40, tol_di=1e-14, tol_vd=1e-14, tol_ps=1e-14, solver="jacobi")
+FIXED = SolverConfig(min_iter=40, max_iter=40, tol_di=1e-14, tol_vd=1e-14, tol_ps=1e-14, solver="jacobi",
+                     gradient="unroll")
+# solves converged to round-off (conjugate gradients, a fixed count well past convergence on these
+# scenes): the map whose derivative the adjoint gives
+CONVERGED = dict(min_iter=300, max_iter=300, tol_di=1e-14, tol_vd=1e-14, tol_ps=1e-14, solver="cg")
 SCENES = {"dam_break_2d": dict(spacing=0.1), "shear_wave": dict(spacing=0.1)}
 
 
@@ -74,7 +79,8 @@ def test_gradients_through_steps_equal_finite_differences(scene, source, wrt):
 
 
 def test_gradients_through_conjugate_gradients_equal_finite_differences():
-    solver = SolverConfig(min_iter=30, max_iter=30, tol_di=1e-14, tol_vd=1e-14, tol_ps=1e-14, solver="cg")
+    solver = SolverConfig(min_iter=30, max_iter=30, tol_di=1e-14, tol_vd=1e-14, tol_ps=1e-14, solver="cg",
+                          gradient="unroll")
     ad, fd = _directional("dam_break_2d", "VD+PS", "vel", solver=solver)
     assert ad == pytest.approx(fd, rel=1e-5)
 
@@ -105,3 +111,72 @@ def test_torch_csr_products_back_propagate_as_if_columns_were_sorted():
     if torch.equal(g, exact):
         pytest.skip("this torch back-propagates CSR values in their own order; the scatter fallback is kept anyway")
     assert torch.equal(g, x[col.sort().values, 0])
+
+
+# ------------------------------------------------------------------------- the adjoint solve
+@pytest.mark.parametrize("source", sorted(SOURCE_TERMS))
+@pytest.mark.parametrize("wrt", ["vel", "pos"])
+def test_the_adjoint_gradient_equals_finite_differences_of_converged_solves(source, wrt):
+    ad, fd = _directional("dam_break_2d", source, wrt, solver=SolverConfig(**CONVERGED, gradient="adjoint"))
+    assert ad == pytest.approx(fd, rel=1e-5, abs=1e-9)
+
+
+def test_a_scene_without_walls_is_differentiated_through_its_iterations():
+    """Without walls a uniform pressure moves nothing, so a periodic fluid's system is singular
+    (the iteration picks the constant): the adjoint mode differentiates the iterations there."""
+    modes = [dataclasses.replace(FIXED, gradient=mode) for mode in ("adjoint", "unroll")]
+    (a, fd), (u, _) = (_directional("shear_wave", "VD+PS", "vel", solver=m) for m in modes)
+    assert a == u and a == pytest.approx(fd, rel=1e-5)
+
+
+@pytest.mark.parametrize("source", ["DI", "VD+PS"])
+def test_the_adjoint_gradient_equals_autograd_through_the_converged_iterations(source):
+    adjoint, _ = _directional("dam_break_2d", source, "pos", solver=SolverConfig(**CONVERGED, gradient="adjoint"))
+    unrolled, _ = _directional("dam_break_2d", source, "pos", solver=SolverConfig(**CONVERGED, gradient="unroll"))
+    assert adjoint == pytest.approx(unrolled, rel=1e-8)
+
+
+def test_the_adjoint_gradient_with_a_wall_term_equals_finite_differences():
+    """The mirror boundary model's wall term makes the operator unsymmetric: the adjoint is then
+    solved on the transposed operator (autograd's vector-Jacobian product)."""
+    solver = SolverConfig(**{**CONVERGED, "solver": "jacobi", "min_iter": 3000, "max_iter": 3000}, gradient="adjoint")
+    ad, fd = _directional("dam_break_2d", "DI", "vel", steps=2, solver=solver, boundary_model="mirror")
+    assert ad == pytest.approx(fd, rel=1e-5)
+
+
+def _saved_bytes(solver, steps=2):
+    """Bytes autograd keeps for the backward pass of ``steps`` steps (saved-tensor hooks)."""
+    total = [0]
+
+    def pack(t):
+        total[0] += t.numel() * t.element_size()
+        return t
+
+    sim = _sim("dam_break_2d", "DI", solver)
+    pos, vel = _start(sim)
+    sim.state = sim.state.replace(vel=vel.requires_grad_(True), pos=pos)
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        for _ in range(steps):
+            sim.step()
+    return total[0]
+
+
+def test_the_adjoint_keeps_memory_independent_of_the_iterations():
+    def cfg(n, mode):
+        return SolverConfig(min_iter=n, max_iter=n, tol_di=1e-14, solver="jacobi", gradient=mode)
+
+    adjoint = [_saved_bytes(cfg(n, "adjoint")) for n in (10, 80)]
+    unrolled = [_saved_bytes(cfg(n, "unroll")) for n in (10, 80)]
+    # (the wall constraint keeps what it needs for the particles it moves, which differ a little)
+    assert adjoint[1] == pytest.approx(adjoint[0], rel=0.01)
+    assert unrolled[1] > 4 * unrolled[0] and unrolled[1] > 10 * adjoint[1]
+
+
+def test_forward_runs_are_unchanged_by_the_gradient_mode():
+    """Nothing requires grad: both modes run the same solve, to the bit."""
+    out = []
+    for mode in ("adjoint", "unroll"):
+        sim = Simulation(make_scene("dam_break_2d", spacing=0.1), source="VD+PS", solver={"gradient": mode})
+        sim.run(0.02)
+        out.append(sim.state.pos)
+    assert torch.equal(out[0], out[1])

@@ -75,6 +75,11 @@ class SolverConfig:
     solver_vd: Optional[str] = None
     solver_ps: Optional[str] = None
     record_history: bool = False  # keep the residual of every iteration (SolveInfo.history)
+    # how a solve is differentiated where autograd needs it (docs/gradients.md): "adjoint" (the
+    # solution's implicit derivative, an adjoint solve in the backward pass; memory independent
+    # of the iterations) or "unroll" (autograd through every iteration: the exact derivative of
+    # the iterate computed, memory growing with the iterations)
+    gradient: str = "adjoint"
 
     @classmethod
     def from_dict(cls, d: Optional[dict]) -> "SolverConfig":
@@ -111,6 +116,7 @@ class SolverConfig:
             value = getattr(self, name)
             if value is not None and not (0.0 <= value <= 1.0):
                 raise ValueError(f"solver setting {name} must lie in [0, 1], got {value!r}")
+        check_choice("gradient mode", self.gradient, ("adjoint", "unroll"))
         for solve in SOLVES:  # every solve's settings are checked now, not at the first step
             self.spec(solve)
 

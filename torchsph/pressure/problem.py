@@ -11,6 +11,7 @@ from ..context import PhaseTimer, StepContext
 from ..ops import scene_mean
 from .config import DEFAULT_SOLVERS, SolverConfig
 from .iisph import IISPHOperator
+from .adjoint import implicit_solve, needs_graph
 from .solvers import SolveResult, get_solver
 
 
@@ -93,12 +94,24 @@ class PressureProblem:
                 # compressed particles (interior, not splashes) keep more of their pressure
                 factor = torch.where(self.rho >= self.rho0, spec.warm_dense, factor)
             p0 = factor * prev
-        result = get_solver(self.method(name, spec.solver))(
-            self.op, rhs, p0, spec.jacobi, mask=fluid, batch=b, num_scenes=ctx.num_scenes, scale=self.rho0,
-            clamp=ctx.clamp, record_history=self.record_history,
-        )
-        self.warm[name] = result.p
+        solver = get_solver(self.method(name, spec.solver))
+        kw = dict(mask=fluid, batch=b, num_scenes=ctx.num_scenes, scale=self.rho0, clamp=ctx.clamp,
+                  record_history=self.record_history)
+        # without walls a uniform pressure moves nothing (on a lattice exactly): a periodic fluid's
+        # system is singular, its solve picking the constant, so there the iterations are
+        # differentiated (docs/gradients.md)
+        if self.config.gradient == "adjoint" and self._every_scene_has_walls() and needs_graph(self.op, rhs):
+            result = implicit_solve(solver, self.op, rhs, p0, spec.jacobi, **kw)
+            self.warm[name] = result.p.detach()  # the solution does not depend on where its iteration started
+        else:
+            result = solver(self.op, rhs, p0, spec.jacobi, **kw)
+            self.warm[name] = result.p
         return result
+
+    def _every_scene_has_walls(self) -> bool:
+        ctx = self.ctx
+        walls = torch.bincount(ctx.batch[ctx.state.boundary], minlength=ctx.num_scenes)
+        return bool((walls > 0).all())
 
     def resample(self, v: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
         """Eq. 17: ``v_i + (grad v)_i shift_i``, the velocity ``v`` at positions moved by
