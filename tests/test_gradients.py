@@ -180,3 +180,79 @@ def test_forward_runs_are_unchanged_by_the_gradient_mode():
         sim.run(0.02)
         out.append(sim.state.pos)
     assert torch.equal(out[0], out[1])
+
+
+def test_gradients_reach_force_parameters_given_as_tensors():
+    """A viscosity and a body force that require grad: their derivatives against central
+    differences of the same runs."""
+    from torchsph import Gravity
+    from torchsph.forces.viscosity import LaminarViscosity
+
+    def loss(nu, g):
+        scene = make_scene("dam_break_2d", spacing=0.1)
+        scene.forces = [Gravity(g), LaminarViscosity(nu)]
+        sim = Simulation(scene, source="DI", dt=0.002, solver=SolverConfig(**CONVERGED), dtype=torch.float64)
+        pos, vel = _start(sim)
+        sim.state = sim.state.replace(pos=pos, vel=vel)
+        for _ in range(3):
+            sim.step()
+        f = sim.state.fluid
+        return (sim.state.pos[f] ** 2).sum() + sim.state.vel[f].sum()
+
+    nu = torch.tensor(0.01, dtype=torch.float64, requires_grad=True)
+    g = torch.tensor([0.0, -9.81], dtype=torch.float64, requires_grad=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        d_nu, d_g = torch.autograd.grad(loss(nu, g), (nu, g))
+    eps = 1e-7
+    with torch.no_grad():
+        fd_nu = (loss(nu + eps, g) - loss(nu - eps, g)) / (2 * eps)
+        fd_gy = (loss(nu, g + torch.tensor([0.0, eps])) - loss(nu, g - torch.tensor([0.0, eps]))) / (2 * eps)
+    assert float(d_nu) == pytest.approx(float(fd_nu), rel=1e-5)
+    assert float(d_g[1]) == pytest.approx(float(fd_gy), rel=1e-5)
+
+
+def test_checkpointed_rollouts_give_the_same_gradient_with_less_memory():
+    from torchsph.gradients import rollout
+
+    def run(every, count=None):
+        sim = _sim("dam_break_2d", "VD+PS", SolverConfig(**CONVERGED))
+        pos, vel = _start(sim)
+        vel = vel.clone().requires_grad_(True)
+        sim.state = sim.state.replace(pos=pos, vel=vel)
+        seen = []
+        if count is not None:
+            from torchsph import Observer
+
+            class Count(Observer):
+                def on_step(self, sim, info):
+                    seen.append(sim.step_count)
+
+            sim.add_observer(Count())
+        saved = [0]
+
+        def pack(t):
+            saved[0] += t.numel() * t.element_size()
+            return t
+
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            st = rollout(sim, 6, checkpoint_every=every)
+            loss = (st.pos[st.fluid] ** 2).sum()
+        (g,) = torch.autograd.grad(loss, vel)
+        return g, saved[0], sim, seen
+
+    g_plain, mem_plain, sim_plain, _ = run(None)
+    g_ckpt, mem_ckpt, sim_ckpt, seen = run(2, count=True)
+    assert torch.allclose(g_ckpt, g_plain, rtol=1e-10, atol=1e-14)
+    assert mem_ckpt < 0.5 * mem_plain
+    assert torch.equal(sim_ckpt.state.pos.detach(), sim_plain.state.pos.detach())
+    assert sim_ckpt.step_count == 6 and sim_ckpt.t == pytest.approx(sim_plain.t) and seen == [1, 2, 3, 4, 5, 6]
+
+
+def test_the_finite_difference_check_helper():
+    from torchsph.gradients import finite_difference_check
+
+    x = torch.tensor([0.3, -1.2], dtype=torch.float64)
+    out = finite_difference_check(lambda y: (y**3).sum(), x, direction=torch.tensor([1.0, 2.0], dtype=torch.float64))
+    assert out["autograd"] == pytest.approx(3 * 0.09 + 2 * 3 * 1.44)
+    assert min(out["relative_error"].values()) < 1e-8

@@ -112,3 +112,18 @@ def check_device(device) -> "torch.device":
     if dev.type not in ("cpu", "cuda"):
         raise ValueError(f"device {device!r} is not supported; use cpu or cuda")
     return dev
+
+
+def parameter(name: str, value):
+    """A force's scalar parameter: a tensor that requires grad is kept as it is (autograd then
+    reaches it: docs/gradients.md), after the same check of its value; anything else is
+    :func:`check_number`'s float."""
+    import torch
+
+    if isinstance(value, torch.Tensor) and value.requires_grad:
+        if value.numel() != 1:
+            raise ValueError(f"{name} must be a single number, got a tensor of shape {list(value.shape)}")
+        check_number(name, float(value.detach()))
+        return value.reshape(())
+    return check_number(name, value)
+

@@ -16,16 +16,21 @@ from . import register_force
 class Gravity:
     """Uniform gravitational acceleration ``g`` (m/s^2), one entry per axis."""
 
-    g: Sequence[float]
+    g: Sequence[float]  # or a [d] tensor that requires grad, to differentiate with respect to it
 
     def __post_init__(self):
-        object.__setattr__(self, "g", tuple(float(x) for x in self.g))
+        if isinstance(self.g, torch.Tensor) and self.g.requires_grad:
+            object.__setattr__(self, "vector", self.g.reshape(-1))
+            object.__setattr__(self, "g", tuple(float(x) for x in self.g.detach().reshape(-1)))
+        else:
+            object.__setattr__(self, "g", tuple(float(x) for x in self.g))
+            object.__setattr__(self, "vector", None)
 
     def acceleration(self, ctx) -> torch.Tensor:
         pos = ctx.state.pos
         if len(self.g) != pos.shape[1]:
             raise ValueError(f"gravity has {len(self.g)} components but the scene is {pos.shape[1]}D")
-        g = torch.tensor(self.g, dtype=pos.dtype, device=pos.device)
+        g = torch.tensor(self.g, dtype=pos.dtype, device=pos.device) if self.vector is None else self.vector.to(pos)
         return g.expand_as(pos)
 
     def force_fn_source(self) -> str:
