@@ -49,7 +49,7 @@ def fit(args, gradient):
         loss = ((traj - target) ** 2).mean() / (target**2).mean()
         loss.backward()
         opt.step()
-        history.append((it, float(loss), float(log_nu.detach().exp())))
+        history.append((it, loss.item() if not loss.requires_grad else loss.detach().item(), float(log_nu.detach().exp())))
         print(f"  [{gradient}] iteration {it:3d}: loss {float(loss):.3e}, nu {history[-1][2]:.5f}", flush=True)
     wall = time.perf_counter() - t0
     return history, wall

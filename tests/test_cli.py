@@ -384,3 +384,40 @@ def test_vtk_without_frames_is_refused_before_an_earlier_run_is_replaced(tmp_pat
     out = _run(base + ["--overwrite", "--vtk"], tmp_path)
     assert out.returncode == 2 and "give --frame-dt too" in out.stderr
     assert (tmp_path / "o" / "stats.jsonl").exists()  # the earlier run is still there
+
+
+def test_help_shows_the_defaults_and_generate_does_not_refer_to_itself():
+    out = subprocess.run([sys.executable, "-m", "torchsph", "run", "--help"], capture_output=True, text=True, cwd=ROOT)
+    assert "default 50)" in out.stdout and "floating precision" in out.stdout
+    gen = subprocess.run([sys.executable, "-m", "torchsph", "generate", "--help"], capture_output=True, text=True,
+                         cwd=ROOT)
+    assert "generate --help" not in gen.stdout and "(default: None)" not in gen.stdout.split("--train")[0]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--spacing", "0.05", "--set", "spacing=0.04"], "--spacing 0.05 and --set spacing=0.04 disagree"),
+    (["--set", "width=5"], "parameter 'width' of scene 'dam_break_2d' (5) must not exceed tank_length"),
+])
+def test_parameter_conflicts_name_the_parameter(tmp_path, args, message):
+    out = _run(["run", "dam_break_2d", "--t-end", "0.01", "--out", "o", "--quiet"] + args, tmp_path)
+    assert out.returncode == 2 and message in out.stderr and not (tmp_path / "o").exists()
+
+
+def test_generate_into_an_unwritable_folder_is_one_line(tmp_path):
+    if os.geteuid() != 0 or not os.path.isdir("/sys"):
+        pytest.skip("needs a folder this user cannot write into even as root (/sys)")
+    out = _run(["generate", "dam_break_2d", "--out", "/sys/ds", "--train", "1", "--valid", "0", "--test", "0",
+                "--quiet"], tmp_path)
+    assert out.returncode == 2 and "cannot write /sys/ds" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_the_progress_bar_never_shows_nan():
+    import io
+
+    from torchsph.io.progress import Progress
+
+    stream = io.StringIO()
+    bar = Progress(1.0, stream=stream)
+    bar.update(0.0)
+    bar.update(0.5, final=True)
+    assert "nan" not in stream.getvalue() and "eta ?" in stream.getvalue()

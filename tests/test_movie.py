@@ -63,3 +63,58 @@ def test_unwritable_outputs_are_one_line_errors(run, tmp_path, capsys):
     assert main(["export", str(run), "--vtk", "--out", str(tmp_path / "afile")]) == 2
     err = capsys.readouterr().err
     assert err.count("torchsph: error: cannot write") == 3 and "Exception ignored" not in err
+
+
+def test_a_render_that_cannot_be_made_is_refused_before_drawing(run, tmp_path, capfd):
+    assert main(["render", str(run), "--out", str(tmp_path / "dam.avi"), "--quiet"]) == 2
+    assert main(["render", str(run), "--out", str(tmp_path / "x.gif"), "--axis", "0", "--quiet"]) == 2
+    err = capfd.readouterr().err
+    assert "movies are .mp4 or .gif" in err and "this run is 2D" in err
+    assert not (tmp_path / "dam.avi").exists() and not (tmp_path / "x.gif").exists()
+
+
+def test_a_read_only_folder_is_refused_before_drawing(run, tmp_path, capfd):
+    if os.geteuid() == 0:
+        pytest.skip("root writes into read-only folders: the unwritable-folder case needs another user")
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    pytest.importorskip("imageio", reason="imageio is not installed")
+    assert main(["render", str(run), "--out", str(ro / "x.gif"), "--quiet"]) == 2
+    err = capfd.readouterr().err
+    assert "cannot write" in err and "Exception ignored" not in err
+
+
+def test_an_unwritable_gif_leaves_no_finaliser_noise(run, tmp_path):
+    """In a fresh interpreter (the writer's finaliser runs at exit): one line, nothing else."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("imageio", reason="imageio is not installed")
+    if os.geteuid() != 0 or not os.path.isdir("/sys"):
+        pytest.skip("needs a folder this user cannot write into even as root (/sys)")
+    out = subprocess.run([sys.executable, "-m", "torchsph", "render", str(run), "--out", "/sys/x.gif", "--quiet"],
+                         capture_output=True, text=True)
+    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0 and "cannot write /sys/x.gif" in out.stderr
+
+
+def test_the_view_holds_fluid_above_the_walls():
+    from torchsph.io.render import frame_box
+
+    walls = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    fluid = np.array([[[0.5, 0.5]], [[0.5, 1.6]], [[np.nan, np.nan]]])
+    lo, hi = frame_box([-1, -1], [3, 3], walls, 0.1, fluid)
+    assert lo == pytest.approx([-0.1, -0.1]) and hi == pytest.approx([1.1, 1.7])
+    assert frame_box([-1, -1], [3, 3], np.zeros((0, 2)), 0.1, fluid) == ([-1, -1], [3, 3])
+
+
+def test_the_colour_bar_label_is_not_cut():
+    """The label's width is measured: the unit of a density bar is drawn whole."""
+    from PIL import ImageDraw
+
+    from torchsph.io.render import with_colorbar
+
+    img = np.full((100, 50, 3), 255, dtype=np.uint8)
+    out = with_colorbar(img, 1093.0, 998.0, "kg/m^3")
+    width = ImageDraw.Draw(Image.new("RGB", (1, 1))).textlength("kg/m^3")
+    assert out.shape[1] >= 50 + 6 + 12 + width
