@@ -97,10 +97,12 @@ class PressureProblem:
         solver = get_solver(self.method(name, spec.solver))
         kw = dict(mask=fluid, batch=b, num_scenes=ctx.num_scenes, scale=self.rho0, clamp=ctx.clamp,
                   record_history=self.record_history)
-        # without walls a uniform pressure moves nothing (on a lattice exactly): a periodic fluid's
-        # system is singular, its solve picking the constant, so there the iterations are
-        # differentiated (docs/gradients.md)
-        if self.config.gradient == "adjoint" and self._every_scene_has_walls() and needs_graph(self.op, rhs):
+        # the adjoint needs a well-posed system: walls and a free surface (the clamp) pin the
+        # pressure's constant. Without walls a uniform pressure moves nothing (on a lattice
+        # exactly) and a closed box pins it only weakly, so a periodic fluid's or a closed box's
+        # solve picks the constant by its iteration: there the iterations are differentiated
+        # (docs/gradients.md)
+        if self.config.gradient == "adjoint" and self._well_posed() and needs_graph(self.op, rhs):
             result = implicit_solve(solver, self.op, rhs, p0, spec.jacobi, **kw)
             self.warm[name] = result.p.detach()  # the solution does not depend on where its iteration started
         else:
@@ -108,10 +110,14 @@ class PressureProblem:
             self.warm[name] = result.p
         return result
 
-    def _every_scene_has_walls(self) -> bool:
+    def _well_posed(self) -> bool:
+        """Whether every scene has walls and a free surface (clamped rows)."""
         ctx = self.ctx
+        if ctx.clamp is None:
+            return False
         walls = torch.bincount(ctx.batch[ctx.state.boundary], minlength=ctx.num_scenes)
-        return bool((walls > 0).all())
+        clamped = torch.bincount(ctx.batch[ctx.clamp], minlength=ctx.num_scenes)
+        return bool(((walls > 0) & (clamped > 0)).all())
 
     def resample(self, v: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
         """Eq. 17: ``v_i + (grad v)_i shift_i``, the velocity ``v`` at positions moved by
