@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import resource
 import time
 
 import torch
@@ -61,6 +60,15 @@ def fit(args, gradient):
 
     opt.step(closure)
     history.append((len(history), history[-1][1], float(log_nu.detach().exp())))
+    saved = [0]  # the bytes autograd keeps for one evaluation's backward pass
+
+    def pack(t):
+        saved[0] += t.numel() * t.element_size()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        trajectory(log_nu.exp(), args.steps, args.dt, args.spacing, gradient)
+    history.append(saved[0])
     wall = time.perf_counter() - t0
     return history, wall
 
@@ -77,19 +85,18 @@ def main(argv=None):
     args = ap.parse_args(argv)
     rows = []
     for gradient in args.modes.split(","):
-        before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         history, wall = fit(args, gradient)
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        saved = history.pop()
         evaluations = len(history) - 1
         rows.append((gradient, history[-1][2], abs(history[-1][2] / args.nu_true - 1), history[-1][1], wall,
-                     wall / evaluations, (peak - before) / 1024, evaluations))
+                     wall / evaluations, saved / 2**20, evaluations))
     print(f"\nnu_true {args.nu_true}, start {args.nu_start}, {args.steps} steps of {args.dt} s, spacing {args.spacing}, "
           f"L-BFGS\n")
     print("| gradient | nu found | error | loss (last evaluation) | evaluations | wall (s) | s / evaluation | "
-          "peak RSS growth (MiB) |")
+          "graph of one evaluation (MiB) |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r[0]} | {r[1]:.6f} | {100 * r[2]:.3f} % | {r[3]:.2e} | {r[7]} | {r[4]:.1f} | {r[5]:.2f} | {r[6]:.0f} |")
+        print(f"| {r[0]} | {r[1]:.6f} | {100 * r[2]:.3f} % | {r[3]:.2e} | {r[7]} | {r[4]:.1f} | {r[5]:.2f} | {r[6]:.1f} |")
 
 
 if __name__ == "__main__":

@@ -197,8 +197,11 @@ def test_resume_after_sigkill_equals_an_uninterrupted_run(tmp_path):
     import signal
     import time
 
+    (tmp_path / "probes.json").write_text(json.dumps({"probes": [{"name": "p", "quantity": "pressure", "at": [0.3, 0.2]},
+                                                                  {"name": "h", "quantity": "height", "at": 0.5}]}))
     base = ["run", "dam_break_2d", "--spacing", "0.05", "--t-end", "0.3", "--frame-dt", "0.05", "--quiet",
-            "--scalars-every", "1", "--images-every", "0", "--histograms-every", "0", "--history-every", "0"]
+            "--scalars-every", "1", "--images-every", "0", "--histograms-every", "0", "--history-every", "0",
+            "--probes", "probes.json"]
     assert _run(base + ["--out", "full"], tmp_path).returncode == 0
     proc = subprocess.Popen([sys.executable, "-m", "torchsph", *base, "--out", "cut", "--checkpoint-every", "0.05"],
                             cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -229,6 +232,7 @@ def test_resume_after_sigkill_equals_an_uninterrupted_run(tmp_path):
         return rows
 
     assert lines("cut") == lines("full")
+    assert (tmp_path / "cut" / "probes.csv").read_text() == (tmp_path / "full" / "probes.csv").read_text()
     with np.load(tmp_path / "full" / "trajectory.npz") as a, np.load(tmp_path / "cut" / "trajectory.npz") as b:
         assert sorted(a.files) == sorted(b.files)
         for k in a.files:

@@ -50,6 +50,11 @@ def get_boundary_model(name: str) -> "BoundaryModel":
 class BoundaryModel:
     """The interface (module docstring); the base class is the ``p_b = 0`` model."""
 
+    # the wall sample's share of a fluid-wall pair's pressure term, ``P_b = mirror * P_i``: 0
+    # where walls carry no pressure, 1 where they mirror the fluid's (what the force on a wall
+    # region sums, torchsph.probes)
+    mirror: float = 0.0
+
     name = "abstract"
 
     def wall_coefficient(self, sums: PairSums, boundary: torch.Tensor) -> Optional[torch.Tensor]:
@@ -69,6 +74,8 @@ class Akinci2012(BoundaryModel):
 @register_boundary_model("mirror")
 class PressureMirroring(BoundaryModel):
     """``p_b = p_i``, ``rho_b = rho_i``: the wall term doubles, ``c_i = sum_b Psi_b gradW_ib``."""
+
+    mirror = 1.0
 
     def wall_coefficient(self, sums, boundary):
         return sums.grad_sum(boundary.to(sums.mass.dtype))

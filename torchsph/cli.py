@@ -115,6 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--resume", metavar="DIR",
                      help="continue the run in DIR from its checkpoint.pt, with the command it was started with; "
                           "the result equals an uninterrupted run")
+    run.add_argument("--probes", metavar="FILE",
+                     help="sample the probes of FILE (YAML or JSON with a probes: list of {name, quantity, at}; "
+                          "'default': the scene file's own) into OUT/probes.csv; docs/probes.md")
+    run.add_argument("--probes-every", type=int, default=1, help="steps between probe samples (default 1)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     tb = run.add_argument_group("TensorBoard (on by default: OUT/tensorboard; view with tensorboard --logdir OUT)")
     tb.add_argument("--tensorboard", metavar="DIR", help="event folder (default OUT/tensorboard)")
@@ -182,6 +186,23 @@ def _write_command(write, out: str, note: str) -> int:
         return 2
     print(f"wrote {os.path.abspath(path)}{note}")
     return 0
+
+
+def _probes(args, scene):
+    """The probes of ``--probes`` (None without it), checked before the run folder is made."""
+    from .probes import load_probes, parse_probes
+
+    if not (isinstance(args.probes_every, int) and args.probes_every >= 1):
+        raise ValueError(f"--probes-every must be an integer >= 1, got {args.probes_every}")
+    if args.probes is None:
+        return None
+    if args.probes == "default":
+        if not scene.probes:
+            raise ValueError(f"scene {scene.name!r} has no probes of its own; give --probes FILE (docs/probes.md)")
+        return parse_probes(scene.probes, scene.dim, f"{scene.name}: probes")
+    if not os.path.exists(args.probes):
+        raise ValueError(f"--probes {args.probes}: no such file (YAML or JSON with a probes: list)")
+    return load_probes(args.probes, scene.dim)
 
 
 def _resume(ap, args):
@@ -325,6 +346,7 @@ def _main(argv=None) -> int:
 
             check_cadences(**{f"--{k}-every": getattr(args, f"{k}_every")
                               for k in ("scalars", "histograms", "images", "history")})
+        probes = _probes(args, scene)
         sim = Simulation(scene, source=args.source, dt=args.dt, cfl=args.cfl, dt_max=args.dt_max,
                          device=args.device, dtype=getattr(torch, args.dtype), solver=solver,
                          neighbor_backend=args.neighbor_backend, boundary_model=args.boundary_model)
@@ -349,7 +371,8 @@ def _main(argv=None) -> int:
             )
         summary = run_to_directory(sim, args.t_end, args.out, frame_dt=args.frame_dt, progress=not args.quiet,
                                    tensorboard=tensorboard, checkpoint_every=args.checkpoint_every,
-                                   command={"argv": argv}, resume=resume, vtk=args.vtk)
+                                   command={"argv": argv}, resume=resume, vtk=args.vtk, probes=probes,
+                                   probes_every=args.probes_every)
     except KeyboardInterrupt as exc:
         return _stopped(exc, args.out, "what was computed is in")
     except ValueError as exc:

@@ -22,7 +22,8 @@ A probe is ``{name, quantity, at}``:
   over the wetted length.
 * ``force``: the force the fluid's pressure exerts on the wall particles inside a box ``at =
   [[lower...], [upper...]]`` (a sensor area, an obstacle): ``F = sum_{b in box} sum_i m_i Psi_b
-  (p_i / rho_i^2) gradW_ib``, the reaction of the wall term of the pressure acceleration.
+  (P_i + P_b) gradW_ib`` with ``P = p / rho^2`` and the boundary model's ``P_b`` (0 for Akinci's
+  walls, ``P_i`` mirrored), the reaction of the wall term of the pressure acceleration.
 
 Vector quantities give one column per axis (``name_x``, ``name_y``, ``name_z``). ``Probes``
 is an observer; it writes ``probes.csv`` (a ``t`` column and one per probe value, a row per
@@ -33,7 +34,6 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 from dataclasses import dataclass
 from typing import List, Optional, Sequence
 
@@ -122,12 +122,12 @@ class Probes(Observer):
     ``probes/<column>`` into ``writer`` (a ``SummaryWriter``) where given."""
 
     def __init__(self, probes: Sequence, every: int = 1, path: Optional[str] = None, scene: int = 0, writer=None,
-                 append: bool = False):
-        if not (isinstance(every, int) and every >= 1):
+                 keep_rows: Optional[int] = None):
+        if not (isinstance(every, int) and not isinstance(every, bool) and every >= 1):
             raise ValueError(f"probes every must be an integer >= 1, got {every!r}")
         self.specs = list(probes)
         self.every, self.path, self.scene, self.writer = every, path, scene, writer
-        self.append = append
+        self.keep_rows = keep_rows  # a resumed run: the rows of path up to its checkpoint are kept
         self.probes: Optional[List[Probe]] = None
         self.rows: List[List[float]] = []
         self.header: List[str] = []
@@ -142,14 +142,30 @@ class Probes(Observer):
             self.probes = parse_probes(mappings, sim.dim)
             self.header = ["t"] + [c for p in self.probes for c in p.columns(sim.dim)]
         if self.path is not None and self._file is None:
-            self._file = open(self.path, "a" if self.append else "w", newline="")
-            self._csv = csv.writer(self._file)
-            if not self.append or os.path.getsize(self.path) == 0:
+            if self.keep_rows is not None:
+                from .io.files import atomic_text
+
+                with open(self.path) as f:
+                    lines = f.readlines()
+                if len(lines) < self.keep_rows + 1:
+                    raise ValueError(f"{self.path} has {len(lines) - 1} rows but the checkpoint holds {self.keep_rows}; "
+                                     "it is not this run's probes")
+                atomic_text(self.path, "".join(lines[: self.keep_rows + 1]))
+                self._file = open(self.path, "a", newline="")
+                self._csv = csv.writer(self._file)
+            else:
+                self._file = open(self.path, "w", newline="")
+                self._csv = csv.writer(self._file)
                 self._csv.writerow(self.header)
+
+    @property
+    def count(self) -> int:
+        """Rows written so far (a resumed run's kept rows included)."""
+        return (self.keep_rows or 0) + len(self.rows)
 
     def on_start(self, sim, t_end):
         self._setup(sim)
-        if sim.step_count == 0 and not self.rows:
+        if sim.step_count == 0 and not self.rows and not self.keep_rows:
             self.sample(sim)
 
     def on_step(self, sim, info):
@@ -331,16 +347,22 @@ def _gauge(sim, at, fl) -> float:
     lo = sim.domain.lower[up]
     if idx.numel() == 0:
         return float(lo)
-    # samples every half spacing over the heights the fluid near the line reaches (phi is smooth
-    # on that scale: the kernel spans four spacings)
-    ylo = max(lo, float(st.pos[idx, up].min()) - sim.kernel.support)
-    yhi = min(sim.domain.upper[up], float(st.pos[idx, up].max()) + sim.kernel.support)
-    n = int(math.ceil((yhi - ylo) / (0.5 * h))) + 1
-    ys = torch.linspace(ylo, yhi, n, dtype=st.pos.dtype)
-    x = torch.zeros((n, dim), dtype=st.pos.dtype)
-    x[:, horizontal] = line
-    x[:, up] = ys
-    phi = (_weights(sim, x, st.pos[idx]) * (st.mass[idx] / st.rho[idx])).sum(1)
+    # samples every half spacing (phi is smooth on that scale: the kernel spans four spacings),
+    # first over the top of the fluid near the line, where the level is unless that top is a
+    # splash, then, if it is, over every height the fluid near the line reaches
+    top = float(st.pos[idx, up].max())
+    reach = sim.kernel.support
+    yhi = min(sim.domain.upper[up], top + reach)
+    for ylo in (max(lo, top - 1.5 * reach), max(lo, float(st.pos[idx, up].min()) - reach)):
+        n = int(math.ceil((yhi - ylo) / (0.5 * h))) + 1
+        ys = torch.linspace(ylo, yhi, n, dtype=st.pos.dtype)
+        x = torch.zeros((n, dim), dtype=st.pos.dtype)
+        x[:, horizontal] = line
+        x[:, up] = ys
+        band = idx[st.pos[idx, up] >= ylo - reach]
+        phi = (_weights(sim, x, st.pos[band]) * (st.mass[band] / st.rho[band])).sum(1)
+        if bool(phi[0] >= 0.5) or ylo <= lo:
+            break
     wet = torch.nonzero(phi >= 0.5).squeeze(1)
     if wet.numel() == 0:
         return float(lo)
@@ -352,7 +374,7 @@ def _gauge(sim, at, fl) -> float:
 
 
 def _wall_force(sim, fl, box) -> torch.Tensor:
-    """``sum_{b in box} sum_i m_i Psi_b (p_i / rho_i^2) gradW_ib`` ``[d]``."""
+    """``sum_{b in box} sum_i m_i Psi_b (P_i + P_b) gradW_ib`` ``[d]`` (module docstring)."""
     st = sim.state
     if not bool(box.any()):
         return torch.zeros(sim.dim, dtype=st.pos.dtype)
@@ -362,6 +384,6 @@ def _wall_force(sim, fl, box) -> torch.Tensor:
     r = st.pos[i_idx].unsqueeze(1) - st.pos[b_idx].unsqueeze(0)  # x_i - x_b
     dist = r.norm(dim=2)
     grad = sim.kernel.grad(r.reshape(-1, sim.dim), dist.reshape(-1)).reshape(r.shape)
-    P = st.mass[i_idx] * st.p[i_idx] / st.rho[i_idx] ** 2
-    # the wall's pressure acceleration on i is -Psi_b P_i gradW_ib: the force on b is its reaction
+    P = (1.0 + sim.walls.mirror) * st.mass[i_idx] * st.p[i_idx] / st.rho[i_idx] ** 2
+    # the wall's pressure acceleration on i is -Psi_b (P_i + P_b) gradW_ib: the force on b is its reaction
     return (P.unsqueeze(1).unsqueeze(2) * st.mass[b_idx].unsqueeze(0).unsqueeze(2) * grad).sum((0, 1))

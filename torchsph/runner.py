@@ -32,6 +32,8 @@ def run_to_directory(
     command: Optional[dict] = None,
     resume: Optional[dict] = None,
     vtk: bool = False,
+    probes=None,
+    probes_every: int = 1,
 ) -> dict:
     """Run ``sim`` to ``t_end`` writing the output files into ``out``; returns the summary.
 
@@ -44,6 +46,8 @@ def run_to_directory(
     to the checkpoint, so that the result equals an uninterrupted run.
     ``vtk``: also write the frames as a ParaView ``.pvd`` series in ``OUT/vtk`` (needs
     ``frame_dt`` and meshio).
+    ``probes``: :class:`torchsph.probes.Probe` list sampled every ``probes_every`` steps into
+    ``OUT/probes.csv`` (and TensorBoard).
     """
     if vtk:
         check_vtk(frame_dt)
@@ -68,7 +72,14 @@ def run_to_directory(
         totals.restore(run_state["totals"])
         if frames is not None:
             frames.restore(run_state["frames"])
-    observers += [o for o in (stats, totals, frames, ProgressBar(t_end, enabled=progress)) if o is not None]
+    probe_obs = None
+    if probes:
+        from .probes import Probes
+
+        probe_obs = Probes(probes, every=probes_every, path=os.path.join(out, "probes.csv"),
+                           writer=logger.writer if logger is not None else None,
+                           keep_rows=run_state.get("probe_rows") if run_state else None)
+    observers += [o for o in (stats, totals, frames, probe_obs, ProgressBar(t_end, enabled=progress)) if o is not None]
     t0 = time.perf_counter()
 
     def summary_of(status: str, error: Optional[str]) -> dict:
@@ -122,7 +133,8 @@ def run_to_directory(
         def extra():
             return {"command": command, "t_end": t_end, "stats_lines": totals.steps, "totals": totals.state(),
                     "frames": frames.state() if frames is not None else None,
-                    "tensorboard": logger.state() if logger is not None else None}
+                    "tensorboard": logger.state() if logger is not None else None,
+                    "probe_rows": probe_obs.count if probe_obs is not None else None}
 
         observers.append(Checkpointer(os.path.join(out, "checkpoint.pt"), checkpoint_every, extra,
                                       next_t=resume["next_checkpoint"] if resume else None,
@@ -166,7 +178,8 @@ def check_vtk(frame_dt) -> None:
     _meshio()
 
 
-RUN_FILES = ("stats.jsonl", "summary.json", "trajectory.npz", "tensorboard", "images", "checkpoint.pt", "vtk")
+RUN_FILES = ("stats.jsonl", "summary.json", "trajectory.npz", "probes.csv", "tensorboard", "images", "checkpoint.pt",
+             "vtk")
 
 
 def prepare_run_folder(out: str, overwrite: bool) -> None:

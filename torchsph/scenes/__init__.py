@@ -56,6 +56,7 @@ class Scene:
     wall_motions: list = field(default_factory=list)
     solver: dict = field(default_factory=dict)  # solver settings the scene asks for (SolverConfig fields)
     source_file: Optional[str] = None  # the scene file it was read from (None: built in Python)
+    probes: list = field(default_factory=list)  # {name, quantity, at} of its sensors (torchsph.probes)
 
     def __post_init__(self):
         self.fluid_pos, self.fluid_vel, self.boundary_pos = self._arrays()

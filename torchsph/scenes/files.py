@@ -42,7 +42,7 @@ from . import SCENES, Scene, make_scene
 from .geometry import box_walls, lattice
 
 TOP_KEYS = ("name", "dim", "spacing", "rho0", "domain", "fluid", "walls", "forces", "clamp_pressure", "time_step",
-            "solver", "on_exit", "base")
+            "solver", "on_exit", "base", "probes")
 FACES = {"left": (0, 0), "right": (0, 1), "bottom": (1, 0), "top": (1, 1), "back": (2, 0), "front": (2, 1)}
 
 
@@ -297,6 +297,14 @@ def scene_from_dict(data: Dict[str, Any], path: str = "<scene>") -> Scene:
         if data["on_exit"] not in EXIT_POLICIES:
             raise ctx.err("on_exit", f"must be 'error' or 'remove', got {data['on_exit']!r}")
         scene.on_exit = data["on_exit"]
+    if "probes" in data:
+        from ..probes import parse_probes
+
+        try:
+            parse_probes(data["probes"], scene.dim)
+        except ValueError as exc:
+            raise ctx.err("probes", str(exc)) from None
+        scene.probes = list(data["probes"])
     if "solver" in data:
         try:
             SolverConfig.from_dict(data["solver"])
