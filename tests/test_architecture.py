@@ -22,9 +22,9 @@ LAYERS = [
     {"pairs", "ops"},
     {"context", "observers", "diagnostics", "boundary", "boundary_models", "buffers", "forces", "pressure", "io.files", "io.render", "io.vtk",
      "io.progress"},
-    {"scenes", "io.writers", "io.movie"},
+    {"scenes", "probes", "io.writers", "io.movie"},
     {"simulation", "io.tensorboard"},
-    {"runner", "data"},
+    {"runner", "data", "gradients"},
     {"cli", "__init__", "__main__"},
 ]
 
