@@ -33,7 +33,7 @@ def main(argv=None):
                                                               "the derivative of the converged solution)")
     args = ap.parse_args(argv)
     params = {} if args.spacing is None else {"spacing": args.spacing}
-    scene = (load_scene(args.scene, **params) if args.scene.endswith((".yaml", ".yml", ".json"))
+    scene = (load_scene(args.scene, params) if args.scene.endswith((".yaml", ".yml", ".json"))
              else make_scene(args.scene, **params))
     solver = SolverConfig(tol_di=args.tol, tol_vd=args.tol, tol_ps=args.tol, max_iter=1000, solver="cg",
                           gradient=args.gradient)

@@ -267,6 +267,26 @@ def test_sigterm_and_sighup_end_a_run_like_ctrl_c(tmp_path, sig):
         assert z["t"][-1] == pytest.approx(summary["t"])
 
 
+def test_a_run_started_under_nohup_keeps_ignoring_sighup(tmp_path):
+    import signal
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-m", "torchsph", "run", "dam_break_2d", "--spacing", "0.05", "--t-end",
+                             "30", "--out", "o", "--quiet", "--no-tensorboard"], cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
+    stats = tmp_path / "o" / "stats.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (stats.exists() and len(stats.read_text().splitlines()) >= 5):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGHUP)
+    time.sleep(1.0)
+    assert proc.poll() is None  # still running
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM and "stopped by SIGTERM" in err
+
+
 @pytest.mark.parametrize("args, message", [
     (["--set", "solver.bogus=1"], "unknown solver setting(s) 'bogus'"),
     (["--set", "solver.max_iter=0"], "max_iter"),

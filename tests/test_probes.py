@@ -131,3 +131,23 @@ def test_the_command_line_takes_probes_from_a_file_or_the_scene_file(tmp_path):
     bare = subprocess.run([sys.executable, "-m", "torchsph", "run", "hydrostatic", "--spacing", "0.1", "--t-end", "0.01",
                            "--out", "p", "--probes", "default", "--quiet"], capture_output=True, text=True, cwd=tmp_path)
     assert bare.returncode == 2 and "has no probes of its own" in bare.stderr and not (tmp_path / "p").exists()
+
+
+def test_probes_see_across_periodic_boundaries():
+    """At a corner of a periodic fluid the fluid fraction is the interior's: the particles
+    across the period count."""
+    from torchsph.probes import _shepard
+
+    sim = Simulation(make_scene("shear_wave", spacing=0.1), source="DI")
+    st = sim.state
+    x = torch.tensor([[0.0, 0.0], [0.55, 0.45]], dtype=torch.float64)
+    _, phi = _shepard(sim, x, st.fluid, st.rho)
+    assert phi[0] == pytest.approx(float(phi[1]), rel=0.02)
+
+
+def test_a_progress_bar_follows_steps_taken_without_run():
+    from torchsph.io.writers import ProgressBar
+
+    sim = Simulation(make_scene("dam_break_2d", spacing=0.1), source="DI")
+    sim.add_observer(ProgressBar(0.01, enabled=False))
+    sim.step()

@@ -102,11 +102,14 @@ def test_spacing_and_parameters_override_a_scene_file_as_they_do_a_scene(tmp_pat
 
     (tmp_path / "tank.json").write_text(to_text(dump_scene("hydrostatic", spacing=0.1), "json"))
     for params in ({"spacing": 0.05}, {"depth": 1.0, "g": 5.0}):
-        got = load_scene(str(tmp_path / "tank.json"), **params)
+        got = load_scene(str(tmp_path / "tank.json"), params)
         want = make_scene("hydrostatic", **{"spacing": 0.1, **params})
         assert torch.equal(got.fluid_pos, want.fluid_pos) and got.dt == want.dt
         assert [f.g for f in got.forces] == [f.g for f in want.forces]
-    assert load_scene(str(tmp_path / "tank.json"), on_exit="remove").on_exit == "remove"
+    assert load_scene(str(tmp_path / "tank.json"), {"on_exit": "remove"}).on_exit == "remove"
+    assert load_scene(str(tmp_path / "tank.json"), {"name": "mine"}).name == "mine"
+    with pytest.raises(SceneFileError, match="base.params"):
+        load_scene(str(tmp_path / "tank.json"), {"path": 1})
     shapes = {"dim": 2, "spacing": 0.1, "fluid": [{"box": {"lower": [0, 0], "upper": [0.5, 0.5]}}]}
     assert scene_from_dict(apply_overrides(shapes, "s.json", {"spacing": 0.05}), "s.json").num_fluid == 100
     with pytest.raises(SceneFileError, match="--set depth does not apply to the scene file s.json"):

@@ -30,12 +30,15 @@ class Terminated(KeyboardInterrupt):
 
 @contextlib.contextmanager
 def signals_as_interrupts():
-    """Within it, SIGTERM and SIGHUP raise :class:`Terminated` (a ``KeyboardInterrupt``); a
-    second signal while the run writes its files is ignored, so that they are complete."""
+    """Within it, SIGTERM and SIGHUP raise :class:`Terminated` (a ``KeyboardInterrupt``), unless
+    the process was started ignoring them (``nohup``); a second signal while the run writes its
+    files is ignored, so that they are complete."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    sigs = [sig for sig in (getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None)) if sig is not None]
+    # a signal the process was started ignoring stays ignored (nohup's SIGHUP)
+    sigs = [sig for sig in (getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None))
+            if sig is not None and signal.getsignal(sig) is not signal.SIG_IGN]
 
     def handler(signum, frame):
         for sig in sigs:
@@ -335,7 +338,7 @@ def _main(argv=None) -> int:
         if args.scene.endswith((".yaml", ".yml", ".json")):
             from .scenes import load_scene
 
-            scene = load_scene(args.scene, **params)
+            scene = load_scene(args.scene, params)
         else:
             scene = make_scene(args.scene, **params)
         # everything is checked before anything is written: a refused command leaves no folder

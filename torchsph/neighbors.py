@@ -487,11 +487,7 @@ def _torch_cluster(pos, radius, batch, domain, receivers=None) -> Neighbors:
             "backend 'torch_cluster' does not support periodic axes; use backend='cell_list' "
             "(or 'auto', which picks it for periodic domains)"
         )
-    if not torch_cluster_available():
-        raise ValueError(
-            "backend 'torch_cluster' needs the torch-cluster package: install torch first, then "
-            "`pip install --no-build-isolation torch-cluster`; or use backend='cell_list'"
-        )
+    check_neighbor_backend("torch_cluster")
     import torch_cluster
 
     n, d = pos.shape

@@ -48,7 +48,6 @@ def _check(nbrs: Neighbors, kernel: Optional[Kernel] = None, gradW=None, **per_p
                              f"({nbrs.radius:g}), so pairs inside the support are missing; search with "
                              f"radius=kernel.support")
     if gradW is not None:
-        per_particle = dict(per_particle)
         if not isinstance(gradW, torch.Tensor) or gradW.shape != nbrs.r_ij.shape:
             raise ValueError(f"gradW must be the kernel gradients per pair, shape {list(nbrs.r_ij.shape)} "
                              f"(ops.kernel_gradients(nbrs, kernel)), got "

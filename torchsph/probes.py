@@ -8,7 +8,7 @@ A probe is ``{name, quantity, at}``:
   where the neighbourhood is full, else the Shepard average ``q(x) = sum_j V_j q_j W(x - x_j) /
   sum_j V_j W(x - x_j)`` with ``V_j = m_j / rho_j``. A pressure point on a wall (within half a spacing of
   a wall particle) gives the wall pressure extrapolated from the fluid as in Adami, Hu & Adams
-  (2012): ``p_w = sum_j (p_j + rho_j g . (x_j - x_w)) W_wj / sum_j W_wj``, the fluid pressure
+  (2012): ``p_w = sum_j (p_j + rho_j g . (x_w - x_j)) W_wj / sum_j W_wj``, the fluid pressure
   carried to the wall with the hydrostatic gradient of the scene's body force. (Neither wall
   model's own samples do: Akinci's walls carry ``p = 0``, the mirror model's the mean of the
   fluid pressures they touch, without the gradient.)
@@ -40,6 +40,7 @@ from typing import List, Optional, Sequence
 import torch
 
 from .observers import Observer
+from .scenes.library import UP
 
 QUANTITIES = ("pressure", "density", "velocity", "height", "flow", "force")
 AXES = "xyz"
@@ -104,16 +105,27 @@ def parse_probes(items, dim: int, where: str = "probes") -> List[Probe]:
 
 
 def load_probes(path: str, dim: int) -> List[Probe]:
-    """The ``probes:`` list of a YAML or JSON file."""
-    from .scenes.files import _read
+    """The ``probes:`` list of a YAML (``.yaml``, ``.yml``) or JSON (``.json``) file."""
+    import json
 
-    data = _read(path)
-    if "probes" not in data:
-        raise ValueError(f"{path} has no probes: list ({{name, quantity, at}} each; docs/probes.md)")
+    if not path.endswith((".yaml", ".yml", ".json")):
+        raise ValueError(f"probes file {path} must end in .yaml, .yml or .json")
+    text = open(path).read()
     try:
-        return parse_probes(data["probes"], dim, f"{path}: probes")
-    except ValueError as exc:
-        raise ValueError(str(exc)) from None
+        if path.endswith(".json"):
+            data = json.loads(text)
+        else:
+            import yaml
+
+            data = yaml.safe_load(text)
+    except ImportError:
+        raise ValueError(f"reading {path} needs PyYAML: pip install pyyaml, or write the probes as JSON") from None
+    except Exception as exc:  # the parsers' own errors (json.JSONDecodeError, yaml.YAMLError)
+        raise ValueError(f"{path} is not valid {'JSON' if path.endswith('.json') else 'YAML'}: "
+                         f"{str(exc).splitlines()[0]}") from None
+    if not isinstance(data, dict) or "probes" not in data:
+        raise ValueError(f"{path} has no probes: list ({{name, quantity, at}} each; docs/probes.md)")
+    return parse_probes(data["probes"], dim, f"{path}: probes")
 
 
 class Probes(Observer):
@@ -137,8 +149,7 @@ class Probes(Observer):
 
     def _setup(self, sim):
         if self.probes is None:
-            raw = [p if isinstance(p, Probe) else p for p in self.specs]
-            mappings = [dict(name=p.name, quantity=p.quantity, at=p.at) if isinstance(p, Probe) else p for p in raw]
+            mappings = [dict(name=p.name, quantity=p.quantity, at=p.at) if isinstance(p, Probe) else p for p in self.specs]
             self.probes = parse_probes(mappings, sim.dim)
             self.header = ["t"] + [c for p in self.probes for c in p.columns(sim.dim)]
         if self.path is not None and self._file is None:
@@ -209,19 +220,18 @@ def _scene_rows(sim, scene: int):
 def _weights(sim, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
     """``W(|x_k - x_j|)`` ``[K, M]`` for points ``x [K, d]`` and particles ``pos [M, d]``
     (minimum image on periodic axes)."""
-    r = x.unsqueeze(1) - pos.unsqueeze(0)
-    dom = sim.domain
-    if dom.any_periodic:
-        size = torch.tensor(dom.size, dtype=r.dtype, device=r.device)
-        per = torch.tensor(dom.periodic, device=r.device)
-        r = torch.where(per, r - torch.round(r / size) * size, r)
-    return sim.kernel.W(r.norm(dim=2))
+    K, M, d = x.shape[0], pos.shape[0], x.shape[1]
+    r = sim.domain.displacement(x.unsqueeze(1).expand(K, M, d).reshape(-1, d), pos.unsqueeze(0).expand(K, M, d).reshape(-1, d))
+    return sim.kernel.W(r.norm(dim=1)).reshape(K, M)
 
 
-def _near(pos: torch.Tensor, x: torch.Tensor, reach: float) -> torch.Tensor:
-    """Indices of the particles within ``reach`` of the bounding box of the points ``x``."""
+def _near(sim, pos: torch.Tensor, x: torch.Tensor, reach: float) -> torch.Tensor:
+    """Indices of the particles within ``reach`` of the bounding box of the points ``x`` along
+    every axis that is not periodic (on a periodic axis, all: their images may be near)."""
     lo, hi = x.min(0).values - reach, x.max(0).values + reach
-    return torch.nonzero(((pos >= lo) & (pos <= hi)).all(1)).squeeze(1)
+    closed = ~torch.tensor(sim.domain.periodic, device=pos.device)
+    inside = ((pos >= lo) & (pos <= hi)) | ~closed
+    return torch.nonzero(inside.all(1)).squeeze(1)
 
 
 def _shepard(sim, x, fl, values, linear: bool = False):
@@ -232,7 +242,7 @@ def _shepard(sim, x, fl, values, linear: bool = False):
     average ``sum_j V_j W q_j / sum_j V_j W`` elsewhere (near the free surface)."""
     st = sim.state
     idx = torch.nonzero(fl).squeeze(1)
-    idx = idx[_near(st.pos[idx], x, sim.kernel.support)]
+    idx = idx[_near(sim, st.pos[idx], x, sim.kernel.support)]
     W = _weights(sim, x, st.pos[idx])
     V = st.mass[idx] / st.rho[idx]
     wv = W * V
@@ -246,7 +256,7 @@ def _shepard(sim, x, fl, values, linear: bool = False):
         M = torch.einsum("km,kma,kmb->kab", wv, basis, basis)
         rhs = torch.einsum("km,kma,mc->kac", wv, basis, cols)
         ok = torch.linalg.cond(M) < MLS_CONDITION
-        fit = torch.linalg.solve(torch.where(ok[:, None, None], M, torch.eye(M.shape[1], dtype=M.dtype)), rhs)[:, 0]
+        fit = torch.linalg.solve(torch.where(ok[:, None, None], M, torch.eye(M.shape[1], dtype=M.dtype, device=M.device)), rhs)[:, 0]
         mean = torch.where(ok.unsqueeze(1), fit, mean)
     mean = torch.where((phi > 0).unsqueeze(1), mean, torch.full_like(mean, math.nan))
     return (mean if vals.dim() == 2 else mean.squeeze(1)), phi
@@ -258,7 +268,7 @@ def _gravity(sim, scene: int) -> torch.Tensor:
         for a, x in enumerate(getattr(f, "g", ()) or ()):
             if type(f).__name__ == "Gravity":
                 g[a] += float(x)
-    return torch.tensor(g, dtype=sim.state.pos.dtype)
+    return torch.tensor(g, dtype=sim.state.pos.dtype, device=sim.state.pos.device)
 
 
 def measure_all(sim, probes: Sequence[Probe], scene: int = 0, on_wall: Optional[List[bool]] = None) -> List[List[float]]:
@@ -271,7 +281,7 @@ def measure_all(sim, probes: Sequence[Probe], scene: int = 0, on_wall: Optional[
     for q, values in (("pressure", st.p), ("density", st.rho), ("velocity", st.vel)):
         ks = [k for k, p in enumerate(probes) if p.quantity == q and not on_wall[k]]
         if ks:
-            x = torch.tensor([probes[k].at for k in ks], dtype=st.pos.dtype)
+            x = torch.tensor([probes[k].at for k in ks], dtype=st.pos.dtype, device=st.pos.device)
             mean, _ = _shepard(sim, x, fl, values, linear=True)
             for k, m in zip(ks, mean.reshape(len(ks), -1).tolist()):
                 out[k] = m
@@ -283,8 +293,10 @@ def _on_wall(sim, probe: Probe, wl) -> bool:
     particle)."""
     if probe.quantity != "pressure" or not bool(wl.any()):
         return False
-    x = torch.tensor([probe.at], dtype=sim.state.pos.dtype)
-    return float((sim.state.pos[wl] - x).norm(dim=1).min()) <= WALL_POINT * sim.spacing
+    x = torch.tensor([probe.at], dtype=sim.state.pos.dtype, device=sim.state.pos.device)
+    walls = sim.state.pos[wl]
+    r = sim.domain.displacement(walls, x.expand_as(walls))
+    return float(r.norm(dim=1).min()) <= WALL_POINT * sim.spacing
 
 
 def measure(sim, probe: Probe, scene: int = 0, wall: Optional[bool] = None) -> List[float]:
@@ -293,9 +305,9 @@ def measure(sim, probe: Probe, scene: int = 0, wall: Optional[bool] = None) -> L
     st, fl, wl = _scene_rows(sim, scene)
     h = sim.spacing
     q = probe.quantity
-    dtype = st.pos.dtype
+    dtype, dev = st.pos.dtype, st.pos.device
     if q in ("pressure", "density", "velocity"):
-        x = torch.tensor([probe.at], dtype=dtype)
+        x = torch.tensor([probe.at], dtype=dtype, device=dev)
         if _on_wall(sim, probe, wl) if wall is None else wall:
             return [_wall_pressure(sim, x, fl, scene)]
         values = {"pressure": st.p, "density": st.rho, "velocity": st.vel}[q]
@@ -305,17 +317,17 @@ def measure(sim, probe: Probe, scene: int = 0, wall: Optional[bool] = None) -> L
         return [_gauge(sim, probe.at, fl)]
     if q == "flow":
         (x0, y0), (x1, y1) = probe.at
-        a, b = torch.tensor([x0, y0], dtype=dtype), torch.tensor([x1, y1], dtype=dtype)
+        a, b = torch.tensor([x0, y0], dtype=dtype, device=dev), torch.tensor([x1, y1], dtype=dtype, device=dev)
         length = float((b - a).norm())
         n = max(2, int(math.ceil(length / (0.25 * h))) + 1)
-        s = torch.linspace(0, 1, n, dtype=dtype).unsqueeze(1)
+        s = torch.linspace(0, 1, n, dtype=dtype, device=dev).unsqueeze(1)
         x = a + s * (b - a)
         t = (b - a) / length
         normal = torch.stack([-t[1], t[0]])
         u, phi = _shepard(sim, x, fl, st.vel)
         un = torch.nan_to_num((u * normal).sum(1)) * phi.clamp(max=1.0)
         return [float(torch.trapezoid(un, dx=length / (n - 1)))]
-    lo, hi = (torch.tensor(c, dtype=dtype) for c in probe.at)
+    lo, hi = (torch.tensor(c, dtype=dtype, device=dev) for c in probe.at)
     box = wl & ((st.pos >= lo) & (st.pos <= hi)).all(1)
     return _wall_force(sim, fl, box).tolist()
 
@@ -323,12 +335,12 @@ def measure(sim, probe: Probe, scene: int = 0, wall: Optional[bool] = None) -> L
 def _wall_pressure(sim, x, fl, scene):
     st = sim.state
     idx = torch.nonzero(fl).squeeze(1)
-    idx = idx[_near(st.pos[idx], x, sim.kernel.support)]
+    idx = idx[_near(sim, st.pos[idx], x, sim.kernel.support)]
     W = _weights(sim, x, st.pos[idx])[0]
     if not bool(W.sum() > 0):
         return math.nan
     g = _gravity(sim, scene)
-    # p_w = p_j + rho_j g . (x_j - x_w): the pressure grows along g from the fluid to the wall
+    # p_w = p_j + rho_j g . (x_w - x_j): the pressure grows along g from the fluid to the wall
     p = st.p[idx] + st.rho[idx] * ((x - st.pos[idx]) @ g)
     return float((W * p).sum() / W.sum())
 
@@ -337,12 +349,15 @@ def _gauge(sim, at, fl) -> float:
     st = sim.state
     h = sim.spacing
     dim = sim.dim
-    up = 1
+    up = UP
     horizontal = [a for a in range(dim) if a != up]
     at = [at] if not isinstance(at, (list, tuple)) else list(at)
-    line = torch.tensor([float(v) for v in at], dtype=st.pos.dtype)
+    line = torch.tensor([float(v) for v in at], dtype=st.pos.dtype, device=st.pos.device)
     idx = torch.nonzero(fl).squeeze(1)
-    near = ((st.pos[idx][:, horizontal] - line).abs() <= sim.kernel.support).all(1)
+    probe_x = torch.zeros((1, dim), dtype=st.pos.dtype, device=st.pos.device)
+    probe_x[0, horizontal] = line
+    offset = sim.domain.displacement(st.pos[idx], probe_x.expand(idx.numel(), dim))
+    near = (offset[:, horizontal].abs() <= sim.kernel.support).all(1)
     idx = idx[near]
     lo = sim.domain.lower[up]
     if idx.numel() == 0:
@@ -355,8 +370,8 @@ def _gauge(sim, at, fl) -> float:
     yhi = min(sim.domain.upper[up], top + reach)
     for ylo in (max(lo, top - 1.5 * reach), max(lo, float(st.pos[idx, up].min()) - reach)):
         n = int(math.ceil((yhi - ylo) / (0.5 * h))) + 1
-        ys = torch.linspace(ylo, yhi, n, dtype=st.pos.dtype)
-        x = torch.zeros((n, dim), dtype=st.pos.dtype)
+        ys = torch.linspace(ylo, yhi, n, dtype=st.pos.dtype, device=st.pos.device)
+        x = torch.zeros((n, dim), dtype=st.pos.dtype, device=st.pos.device)
         x[:, horizontal] = line
         x[:, up] = ys
         band = idx[st.pos[idx, up] >= ylo - reach]
@@ -377,13 +392,14 @@ def _wall_force(sim, fl, box) -> torch.Tensor:
     """``sum_{b in box} sum_i m_i Psi_b (P_i + P_b) gradW_ib`` ``[d]`` (module docstring)."""
     st = sim.state
     if not bool(box.any()):
-        return torch.zeros(sim.dim, dtype=st.pos.dtype)
+        return torch.zeros(sim.dim, dtype=st.pos.dtype, device=st.pos.device)
     b_idx = torch.nonzero(box).squeeze(1)
     i_idx = torch.nonzero(fl).squeeze(1)
-    i_idx = i_idx[_near(st.pos[i_idx], st.pos[b_idx], sim.kernel.support)]
-    r = st.pos[i_idx].unsqueeze(1) - st.pos[b_idx].unsqueeze(0)  # x_i - x_b
-    dist = r.norm(dim=2)
-    grad = sim.kernel.grad(r.reshape(-1, sim.dim), dist.reshape(-1)).reshape(r.shape)
+    i_idx = i_idx[_near(sim, st.pos[i_idx], st.pos[b_idx], sim.kernel.support)]
+    ni, nb, d = i_idx.numel(), b_idx.numel(), sim.dim
+    r = sim.domain.displacement(st.pos[i_idx].unsqueeze(1).expand(ni, nb, d).reshape(-1, d),
+                                st.pos[b_idx].unsqueeze(0).expand(ni, nb, d).reshape(-1, d))  # x_i - x_b
+    grad = sim.kernel.grad(r, r.norm(dim=1)).reshape(ni, nb, d)
     P = (1.0 + sim.walls.mirror) * st.mass[i_idx] * st.p[i_idx] / st.rho[i_idx] ** 2
     # the wall's pressure acceleration on i is -Psi_b (P_i + P_b) gradW_ib: the force on b is its reaction
     return (P.unsqueeze(1).unsqueeze(2) * st.mass[b_idx].unsqueeze(0).unsqueeze(2) * grad).sum((0, 1))

@@ -98,6 +98,7 @@ def render_run(run_dir: str, out: str, *, field: str = "speed", fps: float = 10.
         except OSError as exc:
             raise ValueError(f"cannot write {out}: {exc.strerror}; choose another --out") from None
         writer = make(tmp)
+    done = False
     try:
         for k in range(n):
             keep = np.isfinite(z["pos"][k]).all(1)
@@ -110,9 +111,12 @@ def render_run(run_dir: str, out: str, *, field: str = "speed", fps: float = 10.
             else:
                 writer.append_data(img[: img.shape[0] // 2 * 2, : img.shape[1] // 2 * 2])  # even sizes for video
             bar.update(k + 1)
+        done = True
     finally:
         if writer is not None:
             writer.close()
+        if tmp is not None and not done and os.path.exists(tmp):  # a render that failed leaves no half file
+            os.remove(tmp)
     if tmp is not None:
         os.replace(tmp, out)
     bar.update(n, "done", final=True)

@@ -144,6 +144,8 @@ class ProgressBar(Observer):
         self.bar = Progress(self.t_end, stream=self.stream, enabled=self.enabled, label="", unit="s", start=sim.t)
 
     def on_step(self, sim, info):
+        if self.bar is None:  # stepped without Simulation.run
+            self.on_start(sim, self.t_end)
         line = info.scene(0)
         its = "+".join(str(v) for v in line["iterations"].values())
         self.bar.update(sim.t, f"step {sim.step_count} it {its} vmax {line['vmax']:.3g}")

@@ -99,8 +99,10 @@ def adjoint_solve(op, g: torch.Tensor, free: torch.Tensor, settings: JacobiSetti
         if op.wall is None:  # A = M R with M symmetric: the same system, source rho^2 g
             b = rho2 * g
             scale = float((b.abs().sum() / free.sum().clamp(min=1)))
-            mu = cg(op, b, torch.zeros_like(b), adj, mask=free, batch=batch, num_scenes=num_scenes,
-                    scale=scale, clamp=None).p
+            result = cg(op, b, torch.zeros_like(b), adj, mask=free, batch=batch, num_scenes=num_scenes,
+                        scale=scale, clamp=None)
+            _warn_unconverged(result.info, adj)
+            mu = result.p
             return torch.where(free, mu / rho2.clamp_min(torch.finfo(g.dtype).tiny), torch.zeros_like(g))
 
         def apply_transposed(lam):
@@ -109,6 +111,18 @@ def adjoint_solve(op, g: torch.Tensor, free: torch.Tensor, settings: JacobiSetti
                 (out,) = torch.autograd.grad(op.apply(q), q, lam)
             return out
 
-        lam, _ = relaxed_jacobi(apply_transposed, op.diag, g, torch.zeros_like(g), adj, mask=free, batch=batch,
-                                num_scenes=num_scenes, scale=float(size), clamp=None)
+        lam, info = relaxed_jacobi(apply_transposed, op.diag, g, torch.zeros_like(g), adj, mask=free, batch=batch,
+                                   num_scenes=num_scenes, scale=float(size), clamp=None)
+        _warn_unconverged(info, adj)
         return torch.where(free, lam, torch.zeros_like(g))
+
+
+def _warn_unconverged(info, settings) -> None:
+    """A gradient from an adjoint solve that did not converge is approximate: say so."""
+    if not bool(info.converged.all()):
+        import warnings
+
+        warnings.warn(f"an adjoint pressure solve stopped at max_iter ({settings.max_iter}) with its relative residual "
+                      f"{float(info.residual.max()):.2g} above {settings.tol:g}: the gradient is approximate; "
+                      "raise solver.max_iter", RuntimeWarning, stacklevel=2)
+

@@ -102,7 +102,7 @@ class PressureProblem:
         # exactly) and a closed box pins it only weakly, so a periodic fluid's or a closed box's
         # solve picks the constant by its iteration: there the iterations are differentiated
         # (docs/gradients.md)
-        if self.config.gradient == "adjoint" and self._well_posed() and needs_graph(self.op, rhs):
+        if self.config.gradient == "adjoint" and needs_graph(self.op, rhs) and self._pinned():
             result = implicit_solve(solver, self.op, rhs, p0, spec.jacobi, **kw)
             self.warm[name] = result.p.detach()  # the solution does not depend on where its iteration started
         else:
@@ -110,14 +110,15 @@ class PressureProblem:
             self.warm[name] = result.p
         return result
 
-    def _well_posed(self) -> bool:
-        """Whether every scene has walls and a free surface (clamped rows)."""
+    def _pinned(self) -> bool:
+        """Whether every scene has walls and a free surface: clamped rows whose density is below
+        rest (a scene that clamps but is full everywhere, a closed box, has none)."""
         ctx = self.ctx
         if ctx.clamp is None:
             return False
         walls = torch.bincount(ctx.batch[ctx.state.boundary], minlength=ctx.num_scenes)
-        clamped = torch.bincount(ctx.batch[ctx.clamp], minlength=ctx.num_scenes)
-        return bool(((walls > 0) & (clamped > 0)).all())
+        surface = torch.bincount(ctx.batch[ctx.clamp & ctx.fluid & (self.rho < self.rho0)], minlength=ctx.num_scenes)
+        return bool(((walls > 0) & (surface > 0)).all())
 
     def resample(self, v: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
         """Eq. 17: ``v_i + (grad v)_i shift_i``, the velocity ``v`` at positions moved by

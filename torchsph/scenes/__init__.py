@@ -293,14 +293,21 @@ def _check_memory(spec, full: dict) -> None:
     else:
         return  # small enough to just build
     n = coarse.num_fluid * k**coarse.dim + coarse.num_boundary * k ** (coarse.dim - 1)
-    need = n * BYTES_PER_PARTICLE[coarse.dim]
+    too_big = memory_shortfall(n, coarse.dim, full["spacing"])
+    if too_big:
+        raise ValueError(f"scene {spec.name!r} at spacing {full['spacing']:g} would have {too_big}")
+
+
+def memory_shortfall(n: float, dim: int, spacing: float) -> str:
+    """``""`` where ``n`` particles of a ``dim``-D scene fit in the memory available, else the
+    end of a message: the count, the memory needed and had, and the spacing that would fit."""
+    need = n * BYTES_PER_PARTICLE[dim]
     have = _available_memory()
-    if need > have:
-        fit = full["spacing"] * (need / have) ** (1.0 / coarse.dim)
-        raise ValueError(
-            f"scene {spec.name!r} at spacing {full['spacing']:g} would have about {n:.2g} particles and need about "
-            f"{need / 2**30:.3g} GiB; this machine has {have / 2**30:.3g} GiB available: use a spacing of at least "
-            f"{fit:.3g}")
+    if need <= have:
+        return ""
+    fit = spacing * (need / have) ** (1.0 / dim)
+    return (f"about {n:.2g} particles and need about {need / 2**30:.3g} GiB; this machine has "
+            f"{have / 2**30:.3g} GiB available: use a spacing of at least {fit:.3g}")
 
 
 def _number(scene: str, key: str, value, kind, doc: str):

@@ -30,7 +30,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from typing import Any, Dict
+from typing import Any, Dict, Optional
 
 import torch
 
@@ -182,17 +182,14 @@ def _shape_count(item, dim, h, walls: bool) -> float:
 
 def _check_size(ctx, data, dim, h) -> None:
     """Refuse, before building any particle, a file whose particles would not fit in memory."""
-    from . import BYTES_PER_PARTICLE, _available_memory
+    from . import memory_shortfall
 
     items = [(item, False) for item in data["fluid"]] + [(item, True) for item in (data.get("walls") or [])
                                                           if isinstance(data.get("walls"), list)]
     n = sum(_shape_count(item, dim, h, walls) for item, walls in items if isinstance(item, dict))
-    need, have = n * BYTES_PER_PARTICLE[dim], _available_memory()
-    if need > have:
-        fit = h * (need / have) ** (1.0 / dim)
-        raise ctx.err("spacing", f"at spacing {h:g} the shapes would make about {n:.2g} particles and need about "
-                                 f"{need / 2**30:.3g} GiB; this machine has {have / 2**30:.3g} GiB available: use a "
-                                 f"spacing of at least {fit:.3g}, or smaller shapes")
+    too_big = memory_shortfall(n, dim, h)
+    if too_big:
+        raise ctx.err("spacing", f"at spacing {h:g} the shapes would make {too_big}, or smaller shapes")
 
 
 def _forces(ctx, items, dim):
@@ -237,8 +234,10 @@ def scene_from_dict(data: Dict[str, Any], path: str = "<scene>") -> Scene:
             raise ctx.err("base", f"{', '.join(geometry)} come from the base scene; set them in base.params instead")
         try:
             scene = make_scene(base["scene"], **(base.get("params") or {}))
-        except ValueError as exc:
+        except (ValueError, TypeError) as exc:
             raise ctx.err("base.params", str(exc)) from None
+        if "name" in data:
+            scene.name = str(data["name"])
     else:
         for key in ("dim", "spacing", "fluid"):
             if key not in data:
@@ -326,7 +325,7 @@ def apply_overrides(data: dict, path: str, overrides: dict) -> dict:
     if "base" in data and set(overrides) - {"on_exit"}:
         _drop_derived(data)
     for key, value in overrides.items():
-        if "base" in data and key != "on_exit":
+        if "base" in data and key not in ("on_exit", "name"):
             base = dict(data["base"]) if isinstance(data["base"], dict) else data["base"]
             if isinstance(base, dict):
                 base["params"] = {**(base.get("params") or {}), key: value}
@@ -356,11 +355,11 @@ def _drop_derived(data: dict) -> None:
             del data[key]
 
 
-def load_scene(path: str, **overrides) -> Scene:
+def load_scene(path: str, overrides: Optional[Dict[str, Any]] = None) -> Scene:
     """The scene described by a YAML (``.yaml``, ``.yml``) or JSON (``.json``) file, with
-    ``overrides`` (:func:`apply_overrides`); errors are :class:`SceneFileError` (a
-    ``ValueError``) naming the key and the fix."""
-    scene = scene_from_dict(apply_overrides(_read(path), path, overrides), path)
+    ``overrides`` (``{key: value}``, :func:`apply_overrides`); errors are
+    :class:`SceneFileError` (a ``ValueError``) naming the key and the fix."""
+    scene = scene_from_dict(apply_overrides(_read(path), path, overrides or {}), path)
     scene.source_file = path
     try:
         scene.check()
