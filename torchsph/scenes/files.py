@@ -184,8 +184,8 @@ def _check_size(ctx, data, dim, h) -> None:
     """Refuse, before building any particle, a file whose particles would not fit in memory."""
     from . import memory_shortfall
 
-    items = [(item, False) for item in data["fluid"]] + [(item, True) for item in (data.get("walls") or [])
-                                                          if isinstance(data.get("walls"), list)]
+    walls = data.get("walls") if isinstance(data.get("walls"), list) else []  # a bad walls: building says so
+    items = [(item, False) for item in data["fluid"]] + [(item, True) for item in walls]
     n = sum(_shape_count(item, dim, h, walls) for item, walls in items if isinstance(item, dict))
     too_big = memory_shortfall(n, dim, h)
     if too_big:
