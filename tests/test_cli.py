@@ -250,9 +250,11 @@ def test_sigterm_and_sighup_end_a_run_like_ctrl_c(tmp_path, sig):
     import signal
     import time
 
+    # the signals at their default disposition, whatever this test runs under (nohup ignores SIGHUP)
     proc = subprocess.Popen([sys.executable, "-m", "torchsph", "run", "dam_break_2d", "--spacing", "0.05", "--t-end",
                              "30", "--frame-dt", "0.01", "--out", "o", "--quiet", "--no-tensorboard"],
-                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: [signal.signal(s, signal.SIG_DFL) for s in (signal.SIGTERM, signal.SIGHUP)])
     stats = tmp_path / "o" / "stats.jsonl"
     deadline = time.time() + 120
     while time.time() < deadline and not (stats.exists() and len(stats.read_text().splitlines()) >= 20):
