@@ -4,6 +4,7 @@ side by side (alternating, medians of repeats) on the 2D dam break and the 3D co
 (docs/probes.md).
 
     python scripts/bench_probes.py            # about two minutes here
+    python scripts/bench_probes.py --quick    # coarse scenes, a smoke test
 """
 
 from __future__ import annotations
@@ -42,14 +43,21 @@ def time_steps(scene, with_probes, steps):
     return (time.perf_counter() - t0) / steps * 1e3
 
 
-def main():
+def main(argv=None):
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="coarse scenes and few steps (a smoke test)")
+    args = ap.parse_args(argv)
+    cases = ((("dam_break_2d", dict(spacing=0.05), 3), ("corner_dam_3d", dict(spacing=0.2), 2)) if args.quick else
+             (("dam_break_2d", dict(spacing=0.01), 15), ("corner_dam_3d", dict(spacing=0.02), 5)))
     print(f"load {os.getloadavg()[0]:.2f}, threads {torch.get_num_threads()}")
     print("| scene | particles | ms/step without | ms/step with 10 probes | ratio |")
     print("|---|---|---|---|---|")
-    for name, kw, steps in (("dam_break_2d", dict(spacing=0.01), 15), ("corner_dam_3d", dict(spacing=0.02), 5)):
+    for name, kw, steps in cases:
         scene = make_scene(name, **kw)
         runs = {False: [], True: []}
-        for _ in range(3):
+        for _ in range(1 if args.quick else 3):
             for flag in (False, True):
                 runs[flag].append(time_steps(scene, flag, steps))
         a, b = statistics.median(runs[False]), statistics.median(runs[True])

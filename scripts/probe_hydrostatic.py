@@ -5,6 +5,7 @@ gauge against the depth and the floor's force against the weight, for DI and VD+
 boundary model, after 1 s of settling (means over its last 0.5 s).
 
     python scripts/probe_hydrostatic.py          # about a minute here
+    python scripts/probe_hydrostatic.py --spacing 0.1 --t-end 0.1   # a smoke test
 """
 
 from __future__ import annotations
@@ -18,15 +19,22 @@ G, RHO0, DEPTH, WIDTH, SPACING = 9.81, 1000.0, 1.0, 0.5, 0.025
 LEVELS = [0.1, 0.3, 0.5, 0.7, 0.9]
 
 
-def main():
-    print(f"hydrostatic tank {WIDTH} m wide, {DEPTH} m deep, spacing {SPACING} m; means over t = 0.5-1 s\n")
+def main(argv=None):
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--spacing", type=float, default=SPACING)
+    ap.add_argument("--t-end", type=float, default=1.0, help="settling time (s); the means are over its second half")
+    args = ap.parse_args(argv)
+    spacing, t_end = args.spacing, args.t_end
+    print(f"hydrostatic tank {WIDTH} m wide, {DEPTH} m deep, spacing {spacing} m; means over t = {t_end / 2:g}-{t_end:g} s\n")
     print("| source | walls | " + " | ".join(f"p / rho g (H - y) at y = {y}H" for y in LEVELS)
           + " | floor probe / rho g H | gauge - H (spacings) | floor force / weight | result |")
     print("|---|---|" + "---|" * (len(LEVELS) + 4))
     for source in ("DI", "VD+PS"):
         for walls in ("akinci", "mirror"):
-            scene = make_scene("hydrostatic", depth=DEPTH, width=WIDTH, spacing=SPACING)
-            bottom = float(scene.fluid_pos[:, 1].min()) - 0.5 * SPACING  # the fluid's lower face
+            scene = make_scene("hydrostatic", depth=DEPTH, width=WIDTH, spacing=spacing)
+            bottom = float(scene.fluid_pos[:, 1].min()) - 0.5 * spacing  # the fluid's lower face
             probes = [dict(name=f"p{k}", quantity="pressure", at=[WIDTH / 2, bottom + y * DEPTH])
                       for k, y in enumerate(LEVELS)]
             probes += [dict(name="floor", quantity="pressure", at=[WIDTH / 2, 0.0]),
@@ -36,16 +44,16 @@ def main():
             obs = Probes(probes, every=5)
             sim.add_observer(obs)
             try:
-                sim.run(1.0)
+                sim.run(t_end)
                 status = "ran"
             except ValueError as exc:
                 status = f"stopped at t = {sim.t:.2f} s ({str(exc).split(';')[0][:60]})"
-            rows = np.array([r for r in obs.rows if r[0] >= 0.5]) if sim.t >= 1.0 else np.array(obs.rows[-1:])
+            rows = np.array([r for r in obs.rows if r[0] >= t_end / 2]) if sim.t >= t_end else np.array(obs.rows[-1:])
             mean = rows.mean(0)
             weight = float(sim.state.mass[sim.state.fluid].sum()) * G
             ratios = [mean[1 + k] / (RHO0 * G * (1 - y) * DEPTH) for k, y in enumerate(LEVELS)]
             floor = mean[1 + len(LEVELS)] / (RHO0 * G * DEPTH)
-            gauge = (mean[2 + len(LEVELS)] - (bottom + DEPTH)) / SPACING
+            gauge = (mean[2 + len(LEVELS)] - (bottom + DEPTH)) / spacing
             force = -mean[4 + len(LEVELS)] / weight
             print(f"| {source} | {walls} | " + " | ".join(f"{r:.3f}" for r in ratios)
                   + f" | {floor:.3f} | {gauge:+.2f} | {force:.4f} | {status} |", flush=True)

@@ -284,3 +284,23 @@ def test_speed_vs_error_quick(tmp_path):
         bad = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "speed_vs_error.py"), *args],
                              capture_output=True, text=True, cwd=ROOT)
         assert bad.returncode == 2 and "Traceback" not in bad.stderr and "error:" in bad.stderr, bad.stderr
+
+
+def test_check_gradients_agrees_on_a_small_scene():
+    out = run_script("check_gradients.py", "dam_break_2d", "--spacing", "0.1", "--steps", "2", "--source", "DI")
+    assert "agree" in out.stdout and "autograd" in out.stdout
+
+
+def test_fit_viscosity_tiny():
+    out = run_script("fit_viscosity.py", "--steps", "3", "--iterations", "1", "--modes", "adjoint")
+    assert "| adjoint |" in out.stdout
+
+
+def test_bench_probes_quick():
+    out = run_script("bench_probes.py", "--quick")
+    assert "| dam_break_2d |" in out.stdout and "| corner_dam_3d |" in out.stdout
+
+
+def test_probe_hydrostatic_tiny():
+    out = run_script("probe_hydrostatic.py", "--spacing", "0.1", "--t-end", "0.1")
+    assert out.stdout.count("| DI |") == 2 and out.stdout.count("| VD+PS |") == 2
