@@ -304,3 +304,8 @@ def test_bench_probes_quick():
 def test_probe_hydrostatic_tiny():
     out = run_script("probe_hydrostatic.py", "--spacing", "0.1", "--t-end", "0.1")
     assert out.stdout.count("| DI |") == 2 and out.stdout.count("| VD+PS |") == 2
+
+
+def test_aim_block_tiny():
+    out = run_script("aim_block.py", "--t-end", "0.02", "--iterations", "1", "--every", "5")
+    assert "distance to target" in out.stdout
