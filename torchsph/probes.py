@@ -153,16 +153,10 @@ class Probes(Observer):
             self.probes = parse_probes(mappings, sim.dim)
             self.header = ["t"] + [c for p in self.probes for c in p.columns(sim.dim)]
         if self.path is not None and self._file is None:
-            if self.keep_rows is not None:
-                from .io.files import atomic_text
+            if self.keep_rows is not None:  # the header and the rows up to the checkpoint
+                from .io.files import reopen_after
 
-                with open(self.path) as f:
-                    lines = f.readlines()
-                if len(lines) < self.keep_rows + 1:
-                    raise ValueError(f"{self.path} has {len(lines) - 1} rows but the checkpoint holds {self.keep_rows}; "
-                                     "it is not this run's probes")
-                atomic_text(self.path, "".join(lines[: self.keep_rows + 1]))
-                self._file = open(self.path, "a", newline="")
+                self._file = reopen_after(self.path, self.keep_rows + 1, "lines", "probes")
                 self._csv = csv.writer(self._file)
             else:
                 self._file = open(self.path, "w", newline="")
@@ -263,10 +257,13 @@ def _shepard(sim, x, fl, values, linear: bool = False):
 
 
 def _gravity(sim, scene: int) -> torch.Tensor:
+    """The scene's uniform body forces summed (the ``BodyForce`` protocol), ``[d]``."""
+    from .forces import BodyForce
+
     g = [0.0] * sim.dim
     for f in sim.scenes[scene].forces:
-        for a, x in enumerate(getattr(f, "g", ()) or ()):
-            if type(f).__name__ == "Gravity":
+        if isinstance(f, BodyForce):
+            for a, x in enumerate(f.g):
                 g[a] += float(x)
     return torch.tensor(g, dtype=sim.state.pos.dtype, device=sim.state.pos.device)
 

@@ -46,3 +46,15 @@ def atomic_text(path: str, text: str) -> None:
     with open(tmp, "w") as f:
         f.write(text)
     os.replace(tmp, path)
+
+
+def reopen_after(path: str, keep: int, unit: str, what: str):
+    """``path`` cut to its first ``keep`` lines (atomically) and opened to append after them: a
+    resumed run's file up to its checkpoint. Fewer lines than that is an error naming ``what``
+    the file should hold (``unit``: what a line is)."""
+    with open(path) as f:
+        lines = f.readlines()
+    if len(lines) < keep:
+        raise ValueError(f"{path} has {len(lines)} {unit} but the checkpoint holds {keep}; it is not this run's {what}")
+    atomic_text(path, "".join(lines[:keep]))
+    return open(path, "a", newline="")

@@ -11,7 +11,7 @@ from typing import Optional
 import numpy as np
 
 from ..observers import Observer
-from .files import atomic_npz, atomic_text
+from .files import atomic_npz, reopen_after
 from .progress import Progress
 
 
@@ -24,13 +24,7 @@ class StatsWriter(Observer):
         if keep_lines is None:
             self.file = open(path, "w")
             return
-        with open(path) as f:
-            lines = f.readlines()
-        if len(lines) < keep_lines:
-            raise ValueError(f"{path} has {len(lines)} step lines but the checkpoint is at step {keep_lines}; "
-                             "it is not this run's statistics")
-        atomic_text(path, "".join(lines[:keep_lines]))
-        self.file = open(path, "a")
+        self.file = reopen_after(path, keep_lines, "step lines", "statistics")
 
     def on_step(self, sim, info):
         self.file.write(json.dumps(info.scene(0)) + "\n")

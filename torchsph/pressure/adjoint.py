@@ -102,8 +102,7 @@ def adjoint_solve(op, g: torch.Tensor, free: torch.Tensor, settings: JacobiSetti
             result = cg(op, b, torch.zeros_like(b), adj, mask=free, batch=batch, num_scenes=num_scenes,
                         scale=scale, clamp=None)
             _warn_unconverged(result.info, adj)
-            mu = result.p
-            return torch.where(free, mu / rho2.clamp_min(torch.finfo(g.dtype).tiny), torch.zeros_like(g))
+            return torch.where(free, result.p * op.inv_rho2, torch.zeros_like(g))  # lambda = mu / rho^2
 
         def apply_transposed(lam):
             with torch.enable_grad():
