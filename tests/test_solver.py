@@ -232,10 +232,13 @@ def test_vd_step_meets_tolerance():
     assert err <= 1e-4
 
 
-def test_vdps_changes_the_vd_velocity_only_by_resampling():
+@pytest.mark.parametrize("where", ["predicted", "current"])
+def test_vdps_changes_the_vd_velocity_only_by_resampling(where):
     """From one state, VD+PS moves like VD, then shifts positions by dt^2 a^p(p_PS) and resamples
-    v' there with the velocity gradient of v': v = v' + (grad v') (x - x**)."""
-    base = dam_state("VD+PS", steps=20)
+    v' there with the velocity gradient of v': v = v' + (grad v') (x - x**). The gradient is
+    eq. 18's, on the neighbourhood and densities of x** = x + dt v' ("predicted"), or eq. 19's,
+    on those of x(t) ("current"); rows with fewer than 7 neighbours there keep v'."""
+    base = dam_state("VD+PS", steps=20, ps_neighborhood=where)
     vd = Simulation(make_scene("dam_break_2d", spacing=0.05), source="VD", dt=0.004)
     vd.state, vd.warm = base.state.clone(), {"VD": base.warm["VD"].clone()}
     start = base.state.clone()
@@ -246,13 +249,39 @@ def test_vdps_changes_the_vd_velocity_only_by_resampling():
     assert shift.abs().max() > 0  # the PS solve did shift
     assert shift.norm(dim=1).max() < 0.5 * base.spacing
     k = base.kernel
-    nb = find_neighbors(start.pos, k.support)
-    nb = nb.select(f[nb.i] & f[nb.j])
-    rho = torch.where(f, ops.density(find_neighbors(start.pos, k.support), start.mass, k), torch.ones_like(start.rho))
+    x = start.pos + 0.004 * vd.state.vel * f.unsqueeze(1) if where == "predicted" else start.pos
+    everything = find_neighbors(x, k.support)
+    others = everything.select(f[everything.i] & (everything.i != everything.j))
+    few = torch.bincount(others.i, minlength=start.num_particles) < 7
+    assert bool((few & f).any())  # the column's corners
+    nb = everything.select(f[everything.i] & f[everything.j])
+    rho = torch.where(f, ops.density(everything, start.mass, k), torch.ones_like(start.rho))
     grad = ops.velocity_gradient(nb, start.mass, rho, vd.state.vel, ops.kernel_gradients(nb, k))[f]
-    expected = vd.state.vel[f] + torch.bmm(grad, shift.unsqueeze(2)).squeeze(2)
+    keep = (~few[f]).to(grad.dtype).unsqueeze(1)
+    expected = vd.state.vel[f] + keep * torch.bmm(grad, shift.unsqueeze(2)).squeeze(2)
     torch.testing.assert_close(base.state.vel[f], expected, rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(base.state.p, vd.state.p)  # reported pressure: the VD pressure
+
+
+def test_vdps_shift_at_the_predicted_positions_reaches_rest_density():
+    """One VD+PS step at CFL 1 from a dam break 0.24 s in, the wall constraint off: the density
+    at the new positions, from a brute-force search there, is within the shift solve's 0.1 %
+    tolerance when the shift is solved on the neighbourhood of x** (eq. 18), and several times
+    further off when it is solved on that of x(t) (eq. 19's approximation)."""
+    base = dam_state("VD+PS", steps=60)
+    st0 = base.state.clone()
+    dt = 0.05 / float(st0.vel[st0.fluid].norm(dim=1).max())  # CFL 1
+    err = {}
+    for where in ("predicted", "current"):
+        sim = Simulation(make_scene("dam_break_2d", spacing=0.05), source="VD+PS", dt=dt, wall_distance=0.0,
+                         solver={"ps_neighborhood": where})
+        sim.state, sim.warm = st0.clone(), {k: v.clone() for k, v in base.warm.items()}
+        sim.step()
+        st = sim.state
+        rho = ops.density(find_neighbors(st.pos, sim.kernel.support), st.mass, sim.kernel)[st.fluid] / 1000.0
+        err[where] = float((rho - 1).clamp(min=0).mean())
+    assert err["predicted"] < 1e-3
+    assert err["current"] > 3 * err["predicted"]
 
 
 @pytest.mark.parametrize("source", sorted(SOURCE_TERMS))
@@ -1027,3 +1056,8 @@ def test_compiled_wall_constraint_gives_the_torch_passes_bits(monkeypatch):
     assert not calls
     keep_out_of_walls(pos, vel, nb, st.boundary, sim.domain, 0.75 * sim.spacing)
     assert len(calls) == 1
+
+
+def test_ps_neighborhood_is_checked():
+    with pytest.raises(ValueError, match="PS neighbourhood.*predicted"):
+        SolverConfig(ps_neighborhood="x**")

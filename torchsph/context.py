@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Dict, Optional
+from typing import Callable, Dict, Optional
 
 import torch
 
@@ -38,6 +38,15 @@ class StepContext:
     mean_free: Optional[torch.Tensor] = None  # [B] bool: fully periodic scenes (mean-free source)
     step: int = 0  # steps completed before this one
     walls: Optional[object] = None  # the boundary model (torchsph.boundary_models); None: p_b = 0
+    # positions [N, d] -> the context on their neighbourhood (a new search; set by the Simulation)
+    relocate: Optional[Callable[[torch.Tensor], "StepContext"]] = None
+
+    def at(self, pos: torch.Tensor) -> "StepContext":
+        """This step's context with the fluid at ``pos``: its pairs, kernel sums and densities
+        there (one more neighbour search)."""
+        if self.relocate is None:
+            raise ValueError("this step context cannot search new neighbourhoods (it was built without relocate)")
+        return self.relocate(pos)
 
     @property
     def fluid(self) -> torch.Tensor:

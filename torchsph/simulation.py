@@ -486,9 +486,9 @@ class Simulation:
         nbrs = self._neighbors()
         return nbrs, self._pair_sums(nbrs)
 
-    def _neighbors(self):
+    def _neighbors(self, state=None):
         """The step's pair list (fluid receivers only: static walls need no sums of their own)."""
-        st = self.state
+        st = self.state if state is None else state
         return find_neighbors(st.pos, self.kernel.support, batch=st.batch, domain=self.domain,
                               receivers=st.fluid, backend=self.neighbor_backend)
 
@@ -500,10 +500,19 @@ class Simulation:
         rho = sums.density(self.kernel)
         return torch.where(self.state.fluid, rho, torch.full_like(rho, self.rho0))
 
-    def _context(self, nbrs, sums, rho, dt) -> StepContext:
-        return StepContext(state=self.state, nbrs=nbrs, sums=sums, kernel=self.kernel, rho=rho, rho0=self.rho0,
-                           dt=dt, t=self.t, domain=self.domain, num_scenes=self.num_scenes,
-                           clamp=self.clamp_mask, mean_free=self.mean_free, step=self.step_count, walls=self.walls)
+    def _context(self, nbrs, sums, rho, dt, state=None) -> StepContext:
+        return StepContext(state=self.state if state is None else state, nbrs=nbrs, sums=sums, kernel=self.kernel,
+                           rho=rho, rho0=self.rho0, dt=dt, t=self.t, domain=self.domain, num_scenes=self.num_scenes,
+                           clamp=self.clamp_mask, mean_free=self.mean_free, step=self.step_count, walls=self.walls,
+                           relocate=lambda pos: self._context_at(pos, dt))
+
+    def _context_at(self, pos: torch.Tensor, dt: float) -> StepContext:
+        """The step's context on the neighbourhood of the fluid at ``pos`` (walls where they are):
+        a search, kernel sums and densities there (VD+PS's intermediate positions ``x**``)."""
+        state = self.state.replace(pos=self.domain.wrap(pos) if self.domain.any_periodic else pos)
+        nbrs = self._neighbors(state)
+        sums = self._pair_sums(nbrs)
+        return self._context(nbrs, sums, self._density(sums), dt, state=state)
 
     def _nonpressure(self, ctx: StepContext) -> torch.Tensor:
         st = self.state

@@ -16,6 +16,7 @@ SOLVES = ("DI", "VD", "PS")
 # the method of each solve where the settings name none (SolverConfig.solver); applied by
 # PressureProblem.method, which takes relaxed Jacobi instead where a wall term breaks symmetry
 DEFAULT_SOLVERS = {"DI": "jacobi", "VD": "cg", "PS": "cg"}
+PS_NEIGHBORHOODS = ("predicted", "current")
 
 
 @dataclass(frozen=True)
@@ -74,6 +75,11 @@ class SolverConfig:
     solver_di: Optional[str] = None
     solver_vd: Optional[str] = None
     solver_ps: Optional[str] = None
+    # where VD+PS's shift solve and resampling (eqs. 15-18) take their neighbourhood, densities
+    # and gradients: "predicted", at the intermediate positions x** = x + dt v' (a second
+    # neighbour search per step; the paper's eq. 18), or "current", at x(t) with the density
+    # predicted from v' (the paper's cheaper eq. 19 approximation). docs/solver.md, "VD+PS"
+    ps_neighborhood: str = "predicted"
     record_history: bool = False  # keep the residual of every iteration (SolveInfo.history)
     # how a solve is differentiated where autograd needs it (docs/gradients.md): "adjoint" (the
     # solution's implicit derivative, an adjoint solve in the backward pass; memory independent
@@ -117,6 +123,7 @@ class SolverConfig:
             if value is not None and not (0.0 <= value <= 1.0):
                 raise ValueError(f"solver setting {name} must lie in [0, 1], got {value!r}")
         check_choice("gradient mode", self.gradient, ("adjoint", "unroll"))
+        check_choice("PS neighbourhood", self.ps_neighborhood, PS_NEIGHBORHOODS)
         for solve in SOLVES:  # every solve's settings are checked now, not at the first step
             self.spec(solve)
 

@@ -120,10 +120,19 @@ class PressureProblem:
         surface = torch.bincount(ctx.batch[ctx.clamp & ctx.fluid & (self.rho < self.rho0)], minlength=ctx.num_scenes)
         return bool(((walls > 0) & (surface > 0)).all())
 
+    def moved(self, pos: torch.Tensor) -> "PressureProblem":
+        """The pressure problem of this step with the fluid at ``pos``: the operator, densities
+        and gradients of that neighbourhood (one more search), no predicted velocity, and this
+        problem's settings, warm starts and timer."""
+        return PressureProblem(self.ctx.at(pos), torch.zeros_like(self.v_star), self.config, self.warm, self.timer,
+                               self.record_history)
+
     def resample(self, v: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
         """Eq. 17: ``v_i + (grad v)_i shift_i``, the velocity ``v`` at positions moved by
-        ``shift``, with eq. 19's gradient (:meth:`torchsph.pairs.PairSums.velocity_gradient`) over the fluid neighbours
-        of ``x(t)`` (wall rows keep ``v``)."""
+        ``shift``, with eq. 18/19's gradient (:meth:`torchsph.pairs.PairSums.velocity_gradient`)
+        over the fluid neighbours of this problem's positions. Wall rows keep ``v``, and so do
+        the rows the VD source leaves out (:attr:`divergence_rows`): a gradient from a splash's
+        few neighbours is noise, and extrapolating with it kicks the splash."""
         fl = self.ctx.fluid.to(v.dtype)
         dv = self.ctx.sums.velocity_gradient_along(v, self.rho.clamp(min=1e-12), shift, weight=fl)
-        return v + dv * self.fluid_col
+        return v + dv * (self.fluid_col * self.divergence_rows.unsqueeze(1))

@@ -101,8 +101,17 @@ class VelocityDivergenceParticleShift(SourceTerm):
     def advance(self, problem) -> Update:
         vd = self.vd.advance(problem)  # v'; the positions move with it to x** = x + dt v'
         v_prime = vd.vel
-        # a DI source for v': rho** on the current neighbourhood
-        ps = problem.solve("PS", DensityInvariance.rhs(problem, v_prime))
+        if problem.config.ps_neighborhood == "predicted":
+            # eqs. 15-18 at x** itself: its density, operator and velocity gradient. At CFL ~1
+            # the neighbourhood of x(t) is a particle spacing off, and a shift along its
+            # gradients moves the particles the wrong way (docs/solver.md, "VD+PS")
+            with problem.timer("neighbors_PS"):
+                at = problem.moved(problem.ctx.state.pos + problem.dt * v_prime * problem.fluid_col)
+            rhs = at.rho0 - at.rho
+        else:  # eq. 19's approximation: rho** predicted from v' on the current neighbourhood
+            at = problem
+            rhs = DensityInvariance.rhs(problem, v_prime)
+        ps = at.solve("PS", rhs)
         shift = problem.dt**2 * ps.acceleration * problem.fluid_col  # positions only
-        vel = problem.resample(v_prime, shift)  # eq. 17 with eq. 19's gradient, neighbourhood of x(t)
+        vel = at.resample(v_prime, shift)  # eq. 17
         return Update(vel=vel, p=vd.p, advect=v_prime, shift=shift, infos={**vd.infos, "PS": ps.info})
