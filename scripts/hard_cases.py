@@ -345,8 +345,9 @@ def main(argv=None):
     for name in chosen:
         if name == "ladder":
             ladder = {s: largest_stable_cfl(s, solver, args.quick, args.quiet, sim_kw) for s in sources}
-            runs["largest_stable_cfl"] = {s: best for s, (best, _) in ladder.items()}
-            runs["ladder"] = {s: rows for s, (_, rows) in ladder.items()}
+            # merged per source term, like the cases: a run of one source keeps the others' rungs
+            runs.setdefault("largest_stable_cfl", {}).update({s: best for s, (best, _) in ladder.items()})
+            runs.setdefault("ladder", {}).update({s: rows for s, (_, rows) in ladder.items()})
         else:
             runs.setdefault(name, {})
             for source in sources:

@@ -480,8 +480,9 @@ def test_remeshing_refuses_unequal_masses():
 def test_taylor_green_with_remeshing_decays_at_the_exact_rate(source):
     """Regression band of docs/validation.md: at 20 particles per side, 0.5 s, the energy decay
     rate with remeshing every 5 steps within 15 % of 16 pi^2 / Re for DI (measured +0.7 %) and
-    25 % for VD+PS (+17 % with its converged VD solve; relaxed Jacobi's VD solve, under-converged
-    at 7 iterations, gave +7 %, and converged to 1e-6, +20 %); without it, at least 30 % off."""
+    30 % for VD+PS (+26 % with the shift solved at x**, +17 % with eq. 19's approximation on the
+    neighbourhood of x(t); at 40 particles per side both give +4.2 %, so the gap is this coarse
+    resolution's); without it, at least 30 % off."""
     errors = []
     for remesh in (5, 0):
         sim = Simulation(make_scene("taylor_green_2d", spacing=0.05, remesh=remesh), source=source)
@@ -490,7 +491,7 @@ def test_taylor_green_with_remeshing_decays_at_the_exact_rate(source):
         sim.run(0.5)
         e = float((m * (sim.state.vel**2).sum(1)).sum()) / e0
         errors.append(-math.log(e) / sim.t / (16 * math.pi**2 / 100) - 1)
-    assert abs(errors[0]) < (0.15 if source == "DI" else 0.25) and errors[1] > 0.3, errors
+    assert abs(errors[0]) < (0.15 if source == "DI" else 0.30) and errors[1] > 0.3, errors
 
 
 def test_surface_tension_depth_2d_scales_the_cohesion_only():

@@ -286,8 +286,13 @@ def test_speed_vs_error_quick(tmp_path):
         assert bad.returncode == 2 and "Traceback" not in bad.stderr and "error:" in bad.stderr, bad.stderr
 
 
-def test_check_gradients_agrees_on_a_small_scene():
-    out = run_script("check_gradients.py", "dam_break_2d", "--spacing", "0.1", "--steps", "2", "--source", "DI")
+def test_check_gradients_agrees_on_a_small_scene(tmp_path):
+    # the open tank: with the lid (the scene's default) the central differences of this
+    # 72-particle case move by 4e-3 between steps 1e-5 and 1e-6 (a clamp switching within the
+    # step), while the adjoint and the unrolled gradient agree with each other
+    scene = tmp_path / "open.yaml"
+    scene.write_text("base: {scene: dam_break_2d, params: {closed: false, spacing: 0.1}}\n")
+    out = run_script("check_gradients.py", str(scene), "--steps", "2", "--source", "DI")
     assert "agree" in out.stdout and "autograd" in out.stdout
 
 

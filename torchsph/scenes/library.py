@@ -130,13 +130,15 @@ def _shear_wave(L, v0, spacing, dt, viscosity, clamp):
 
 @register_scene(
     "dam_break_2d",
-    "water column against the left wall of a tank, gravity (paper 5.2)",
+    "water column against the left wall of a closed tank, gravity (paper 5.2)",
     (2,),
     width=(0.6, "water column width (m)"),
     height=(1.2, "water column height (m)"),
     tank_length=(3.22, "tank length (m)"),
     tank_height=(2.0, "tank wall height (m)"),
-    closed=(False, "put a lid on the tank"),
+    # the run-up along the far wall overtops 2 m walls within 1.5-1.8 s at spacing 0.02, so an
+    # open tank loses its splashes before the paper's 5 s (docs/scenes.md)
+    closed=(True, "put a lid on the tank (false: open at the top, splashes can leave)"),
     spacing=(0.02, "particle spacing h (m)"),
     wall_gap=(0.0, GAP_DOC),
     g=(G, "gravity (m/s^2)"),
