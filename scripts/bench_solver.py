@@ -34,7 +34,7 @@ from torchsph import Simulation, _native, make_scene  # noqa: E402
 ANCHOR = os.path.join(HERE, "..", "..", "shared", "anchors", "splishsplash", "run_anchor.py")
 
 
-def run_torchsph(source, dt, args, tol_di=None, accel="default", sums="compiled"):
+def run_torchsph(source, dt, args, tol_di=None, accel="default", sums="compiled", ps="predicted"):
     """One configuration; ``sums``: the IISPH operator's pair sums as the compiled passes
     (where they run) or the sparse products (the compiled loops off: ``torchsph._native.COMPILED``)."""
     _native.COMPILED = sums == "compiled"
@@ -47,6 +47,8 @@ def run_torchsph(source, dt, args, tol_di=None, accel="default", sums="compiled"
         solver.update(accel="jacobi" if accel == "cg" else accel, solver="cg" if accel == "cg" else "jacobi")
     if tol_di is not None:
         solver["tol_di"] = tol_di
+    if source == "VD+PS":
+        solver["ps_neighborhood"] = ps
     sim = Simulation(scene, source=source, dt=dt, dtype=getattr(torch, args.dtype), solver=solver)
     rows = []
     for k in range(args.warmup + args.steps):
@@ -61,7 +63,8 @@ def run_torchsph(source, dt, args, tol_di=None, accel="default", sums="compiled"
     _native.COMPILED = None
     return dict(
         code="torchsph", method=(source if tol_di is None else f"{source} (tol_di={tol_di:g})")
-        + ("" if accel == "default" else f" ({accel})") + ("" if compiled else " (sparse sums)"), dt=dt, fluid=scene.num_fluid, boundary=scene.num_boundary,
+        + ("" if accel == "default" else f" ({accel})") + ("" if compiled else " (sparse sums)")
+        + (" (PS on x(t))" if source == "VD+PS" and ps == "current" else ""), dt=dt, fluid=scene.num_fluid, boundary=scene.num_boundary,
         ms_per_step=statistics.median(r.ms["total"] for r in rows),
         ms_neighbors=statistics.median(r.ms["neighbors"] for r in rows),
         ms_kernel=statistics.median(r.ms["kernel"] for r in rows),
@@ -180,6 +183,9 @@ def main(argv=None):
     ap.add_argument("--sums", default="compiled",
                     help="the operator's pair sums to compare, comma-separated: compiled (csrc/pair_sums.c, "
                          "the default where it builds), sparse (the sparse products)")
+    ap.add_argument("--ps-neighborhoods", default="predicted",
+                    help="VD+PS's solver.ps_neighborhood values to compare, comma-separated: predicted (the "
+                         "default: the shift solve at x**, a second search), current (eq. 19's approximation)")
     ap.add_argument("--repeat", type=int, default=1,
                     help="rounds of every configuration (SPlisHSPlasH included), interleaved; the tables give "
                          "each number's median over the rounds (this machine's timings spread by 10-20 %%)")
@@ -198,6 +204,11 @@ def main(argv=None):
                 SolverConfig(accel=accel)
         except ValueError as exc:
             ap.error(f"--accels: {exc} (or 'cg', 'default')")
+    for ps in args.ps_neighborhoods.split(","):
+        try:
+            SolverConfig(ps_neighborhood=ps)
+        except ValueError as exc:
+            ap.error(f"--ps-neighborhoods: {exc}")
     bad = sorted(set(args.sums.split(",")) - {"compiled", "sparse"})
     if bad:
         ap.error(f"--sums: unknown {', '.join(map(repr, bad))}; valid: compiled, sparse")
@@ -210,10 +221,11 @@ def main(argv=None):
             for source in args.sources.split(","):
                 for accel in args.accels.split(","):
                     for sums in args.sums.split(","):
-                        t0 = time.perf_counter()
-                        results.append(run_torchsph(source, dt, args, accel=accel, sums=sums))
-                        print(f"  round {k + 1}/{args.repeat}: torchsph {source} {accel} {sums} dt={dt}: "
-                              f"{time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+                        for ps in (args.ps_neighborhoods.split(",") if source == "VD+PS" else ["predicted"]):
+                            t0 = time.perf_counter()
+                            results.append(run_torchsph(source, dt, args, accel=accel, sums=sums, ps=ps))
+                            print(f"  round {k + 1}/{args.repeat}: torchsph {source} {accel} {sums} {ps} dt={dt}: "
+                                  f"{time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
             if "DI" in args.sources.split(","):
                 for tol in [float(x) for x in args.di_tols.split(",") if x.strip()]:
                     results.append(run_torchsph("DI", dt, args, tol_di=tol))
