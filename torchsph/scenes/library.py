@@ -137,7 +137,7 @@ def _shear_wave(L, v0, spacing, dt, viscosity, clamp):
     tank_length=(3.22, "tank length (m)"),
     tank_height=(2.0, "tank wall height (m)"),
     # the run-up along the far wall overtops 2 m walls within 1.5-1.8 s at spacing 0.02, so an
-    # open tank loses its splashes before the paper's 5 s (docs/scenes.md)
+    # open tank loses its splashes before the paper's 5 s (docs/stability.md)
     closed=(True, "put a lid on the tank (false: open at the top, splashes can leave)"),
     spacing=(0.02, "particle spacing h (m)"),
     wall_gap=(0.0, GAP_DOC),
