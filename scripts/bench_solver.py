@@ -56,7 +56,8 @@ def run_torchsph(source, dt, args, tol_di=None, accel="default", sums="compiled"
         if k >= args.warmup:
             rows.append(info)
     iters = [sum(v[0] for v in r.iterations.values()) for r in rows]
-    pressure_ms = sum(r.ms["pressure"] for r in rows)
+    # VD+PS's second search (phase neighbors_PS) runs inside the pressure phase; it is no iteration
+    pressure_ms = sum(r.ms["pressure"] - r.ms.get("neighbors_PS", 0.0) for r in rows)
     solve_ms = sum(v for r in rows for k, v in r.ms.items() if k.startswith("solve_"))  # the Jacobi loops alone
     num_pairs = sim._pairs()[0].i.numel()  # the last state's pairs, outside the timed steps
     traffic = bytes_per_iteration(sim.state.num_particles, num_pairs, 3, sim.dtype, compiled=compiled)

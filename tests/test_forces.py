@@ -269,6 +269,29 @@ def test_a_piston_pushes_the_fluid_and_keeps_it_out():
     assert sim.particle_types()[walls[piston]].eq(2).all()
 
 
+def test_vdps_shift_neighbourhood_has_the_walls_where_they_will_be():
+    """VD+PS's shift solve at x** sees a moving wall advanced over the step (and the wall
+    volumes made anew for it), static walls where they are, and the fluid where it is sent."""
+    scene = make_scene("hydrostatic", dim=2, spacing=0.05, depth=0.3, width=0.5)
+    wall = scene.boundary_pos
+    piston = (wall[:, 0] < 1e-9) & (wall[:, 1] > 1e-9)
+    scene.wall_motions = [(piston, Translation([0.5, 0.0]))]
+    sim = Simulation(scene, source="VD+PS", dt=0.002)
+    sim.step()
+    st = sim.state
+    nb, sums = sim._pairs()
+    ctx = sim._context(nb, sums, sim._density(sums), 0.002)
+    target = st.pos + 0.01 * st.fluid.to(st.pos.dtype).unsqueeze(1)
+    moved = ctx.at(target).state
+    walls = st.boundary.nonzero().squeeze(1)
+    expected = st.pos[walls].clone()
+    expected[piston, 0] += 0.5 * 0.002
+    torch.testing.assert_close(moved.pos[walls], expected, rtol=0, atol=1e-12)
+    torch.testing.assert_close(moved.pos[st.fluid], target[st.fluid])
+    assert not torch.equal(moved.mass[walls], st.mass[walls])  # Akinci volumes for the moved piston
+    assert torch.equal(sim.state.pos, st.pos)  # the simulation's own state is left alone
+
+
 def test_a_paddle_rotates_about_its_hinge():
     """A flap wave maker: a wall rotating about a hinge on the floor with an oscillating angular
     velocity, its particles staying at their distance from the hinge."""

@@ -434,24 +434,34 @@ class Simulation:
         """Prescribed wall motion: before the step, the moving walls' velocity at mid-step;
         after it, their positions, and the Akinci volumes of the walls anew if any moved."""
         st = self.state
+        if positions:
+            pos, mass = self._walls_moved(st.pos, st.mass, dt)
+            self.state = st.replace(pos=pos, mass=mass)
+            return
         ids = self.buffers.particle["motion"]
-        pos, vel, moved = st.pos, st.vel, False
+        vel = st.vel
         for k, motion in enumerate(self._motions):
             rows = (ids == k).nonzero().squeeze(1)
-            if rows.numel() == 0:
-                continue
-            if positions:
-                if motion.moves:
-                    pos = pos.index_copy(0, rows, motion.advance(pos[rows], self.t, dt))
-                    moved = True
-            else:
-                vel = vel.index_copy(0, rows, motion.velocity_at(pos[rows], self.t + 0.5 * dt))
-        mass = st.mass
+            if rows.numel():
+                vel = vel.index_copy(0, rows, motion.velocity_at(st.pos[rows], self.t + 0.5 * dt))
+        self.state = st.replace(vel=vel)
+
+    def _walls_moved(self, pos: torch.Tensor, mass: torch.Tensor, dt: float):
+        """``(pos, mass)`` with the moving walls' rows advanced from ``t`` over ``dt`` and, if any
+        moved, every wall's Akinci pseudo-mass anew (the other rows as given)."""
+        st = self.state
+        ids = self.buffers.particle["motion"]
+        moved = False
+        for k, motion in enumerate(self._motions):
+            rows = (ids == k).nonzero().squeeze(1)
+            if rows.numel() and motion.moves:
+                pos = pos.index_copy(0, rows, motion.advance(pos[rows], self.t, dt))
+                moved = True
         if moved:
             walls = st.boundary.nonzero().squeeze(1)
             psi = wall_pseudo_masses(pos[walls], self.kernel, self.rho0, self.domain, batch=st.batch[walls])
             mass = mass.index_copy(0, walls, psi.to(mass.dtype))
-        self.state = st.replace(pos=pos, vel=vel, mass=mass)
+        return pos, mass
 
     def _lowest_speed_limit(self, limit: torch.Tensor) -> float:
         """The smallest scene speed limit, read again only when the limits change (a new tensor
@@ -492,9 +502,9 @@ class Simulation:
         return find_neighbors(st.pos, self.kernel.support, batch=st.batch, domain=self.domain,
                               receivers=st.fluid, backend=self.neighbor_backend)
 
-    def _pair_sums(self, nbrs):
+    def _pair_sums(self, nbrs, mass=None):
         """The pair sums of ``nbrs``, with the kernel gradients and, for ``"csr"``, the CSR layout."""
-        return PairSums(nbrs, self.state.mass, backend=self.operator, kernel=self.kernel)
+        return PairSums(nbrs, self.state.mass if mass is None else mass, backend=self.operator, kernel=self.kernel)
 
     def _density(self, sums) -> torch.Tensor:
         rho = sums.density(self.kernel)
@@ -507,11 +517,15 @@ class Simulation:
                            relocate=lambda pos: self._context_at(pos, dt))
 
     def _context_at(self, pos: torch.Tensor, dt: float) -> StepContext:
-        """The step's context on the neighbourhood of the fluid at ``pos`` (walls where they are):
-        a search, kernel sums and densities there (VD+PS's intermediate positions ``x**``)."""
-        state = self.state.replace(pos=self.domain.wrap(pos) if self.domain.any_periodic else pos)
+        """The step's context with the fluid at ``pos`` and the moving walls where they will be
+        at ``t + dt``: a search, kernel sums and densities there (VD+PS's intermediate positions
+        ``x**``). Called within the step, before the state moves on."""
+        mass = self.state.mass
+        if self._motions:
+            pos, mass = self._walls_moved(pos, mass, dt)
+        state = self.state.replace(pos=self.domain.wrap(pos) if self.domain.any_periodic else pos, mass=mass)
         nbrs = self._neighbors(state)
-        sums = self._pair_sums(nbrs)
+        sums = self._pair_sums(nbrs, mass)
         return self._context(nbrs, sums, self._density(sums), dt, state=state)
 
     def _nonpressure(self, ctx: StepContext) -> torch.Tensor:

@@ -78,7 +78,8 @@ class SolverConfig:
     # where VD+PS's shift solve and resampling (eqs. 15-18) take their neighbourhood, densities
     # and gradients: "predicted", at the intermediate positions x** = x + dt v' (a second
     # neighbour search per step; the paper's eq. 18), or "current", at x(t) with the density
-    # predicted from v' (the paper's cheaper eq. 19 approximation). docs/solver.md, "VD+PS"
+    # predicted from v' (the paper's cheaper eq. 19 approximation; both resample only the rows
+    # the VD source keeps). docs/solver.md, "VD+PS"
     ps_neighborhood: str = "predicted"
     record_history: bool = False  # keep the residual of every iteration (SolveInfo.history)
     # how a solve is differentiated where autograd needs it (docs/gradients.md): "adjoint" (the

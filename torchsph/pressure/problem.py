@@ -3,7 +3,7 @@ solves, each warm-started from its own pressure of the previous step."""
 
 from __future__ import annotations
 
-from typing import Dict
+from typing import Dict, Optional
 
 import torch
 
@@ -26,7 +26,8 @@ class PressureProblem:
 
     Args:
         ctx: the step's context.
-        v_star: the predicted velocity ``v* = v + dt a^nonp`` ``[N, d]``.
+        v_star: the predicted velocity ``v* = v + dt a^nonp`` ``[N, d]`` (None: no predicted
+            density rate, as for the shift solve at ``x**``).
         config: the solver settings.
         warm: this simulation's warm-start store, ``{solve name: p [N]}``; each solve reads its
             previous pressure from it and writes its new one.
@@ -34,7 +35,7 @@ class PressureProblem:
         record_history: keep the residual of every iteration.
     """
 
-    def __init__(self, ctx: StepContext, v_star: torch.Tensor, config: SolverConfig,
+    def __init__(self, ctx: StepContext, v_star: Optional[torch.Tensor], config: SolverConfig,
                  warm: Dict[str, torch.Tensor], timer: PhaseTimer, record_history: bool = False):
         self.ctx, self.v_star, self.config, self.warm, self.timer = ctx, v_star, config, warm, timer
         self.record_history = record_history
@@ -124,8 +125,7 @@ class PressureProblem:
         """The pressure problem of this step with the fluid at ``pos``: the operator, densities
         and gradients of that neighbourhood (one more search), no predicted velocity, and this
         problem's settings, warm starts and timer."""
-        return PressureProblem(self.ctx.at(pos), torch.zeros_like(self.v_star), self.config, self.warm, self.timer,
-                               self.record_history)
+        return PressureProblem(self.ctx.at(pos), None, self.config, self.warm, self.timer, self.record_history)
 
     def resample(self, v: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
         """Eq. 17: ``v_i + (grad v)_i shift_i``, the velocity ``v`` at positions moved by
