@@ -1061,3 +1061,15 @@ def test_compiled_wall_constraint_gives_the_torch_passes_bits(monkeypatch):
 def test_ps_neighborhood_is_checked():
     with pytest.raises(ValueError, match="PS neighbourhood.*predicted"):
         SolverConfig(ps_neighborhood="x**")
+
+
+def test_a_checkpoint_of_other_settings_names_the_setting():
+    a = Simulation(make_scene("hydrostatic", spacing=0.1), source="VD+PS", dt=0.002)
+    a.step()
+    b = Simulation(make_scene("hydrostatic", spacing=0.1), source="VD+PS", dt=0.002,
+                   solver={"ps_neighborhood": "current"})
+    with pytest.raises(ValueError, match=r"solver\.ps_neighborhood = 'predicted' \(this simulation: 'current'\);"):
+        b.load_state_dict(a.state_dict())
+    b = Simulation(make_scene("hydrostatic", spacing=0.1), source="VD+PS", dt=0.002)
+    b.load_state_dict(a.state_dict())  # the same settings load
+    assert b.step_count == 1

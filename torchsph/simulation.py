@@ -699,9 +699,16 @@ class Simulation:
                              "from the checkpoint's scenes (make_scene(name, **params) for each)")
         mine = self._settings()
         for key, value in sd["settings"].items():
-            if mine.get(key) != value:
-                raise ValueError(f"the checkpoint was written with {key} = {value!r}, this simulation has "
-                                 f"{mine.get(key)!r}; build the simulation with the checkpoint's settings")
+            ours = mine.get(key)
+            if ours == value:
+                continue
+            pairs = [(key, value, ours)]
+            if isinstance(value, dict) and isinstance(ours, dict):  # name the settings that differ
+                pairs = [(f"{key}.{k}", value.get(k, "unset"), ours.get(k, "unset")) for k in sorted(set(value) | set(ours))
+                         if value.get(k, "unset") != ours.get(k, "unset")]
+            said = "; ".join(f"{k} = {v!r} (this simulation: {o!r})" for k, v, o in pairs)
+            raise ValueError(f"the checkpoint was written with {said}; build the simulation with the checkpoint's "
+                             "settings")
         dev = self.device
         state = ParticleState(**{k: v.to(dev) for k, v in sd["state"].items()})
         self.buffers = Buffers(state, list(self.scenes), list(sd["on_exit"]),
