@@ -69,15 +69,30 @@ def test_a_dataloader_batches_trajectories_of_different_sizes_with_collate(tmp_p
 
 def test_lagrangebench_layout_and_metadata(tmp_path):
     cfg, out, _ = make(tmp_path)
+    meta = json.load(open(os.path.join(out, "metadata.json")))
+    real = {s: [shard(out, s, i)["kind"].shape[0] for i in range(n)] for s, n in (("train", 3), ("valid", 1), ("test", 1))}
+    assert len(set(sum(real.values(), []))) > 1  # the family samples the column's size: padding is needed
+    assert meta["num_particles_max"] == max(sum(real.values(), [])) and meta["pad_type"] == -1
+    assert all(meta[f"num_particles_{s}"] == real[s] for s in real)
     with h5py.File(os.path.join(out, "train.h5"), "r") as f:  # the way LagrangeBench reads it
         assert sorted(f.keys()) == ["00000", "00001", "00002"]
-        g = f["00001"]
-        assert set(g.keys()) == {"particle_type", "position"}
-        pos = g["position"]
-        assert pos.dtype == np.float32 and pos.compression == "gzip" and pos.shape[0] == 4 and pos.shape[2] == 2
-        assert pos.shape[1] == g["particle_type"].shape[0]
-        np.testing.assert_array_equal(pos[:], shard(out, "train", 1)["position"])
-    meta = json.load(open(os.path.join(out, "metadata.json")))
+        for i in range(3):
+            g = f[f"{i:05d}"]
+            assert set(g.keys()) == {"particle_type", "position"}
+            pos, ptype = g["position"], g["particle_type"][:]
+            assert pos.dtype == np.float32 and pos.compression == "gzip" and pos.shape == (4, meta["num_particles_max"], 2)
+            n = real["train"][i]
+            np.testing.assert_array_equal(pos[:, :n], shard(out, "train", i)["position"])
+            assert (ptype[n:] == -1).all() and (ptype[:n] >= 0).all()  # padding at the end, as LagrangeBench pads
+            pads = pos[:, n:]
+            assert (pads == pads[:1]).all()  # at rest
+            # brute force: no padding particle within a connectivity radius of any other particle
+            everything = pos[:].reshape(-1, 2)
+            d = np.linalg.norm(pads[0][:, None, :] - everything[None, :, :], axis=-1)
+            d[d == 0] = np.inf  # itself, in every frame
+            assert d.min() > 2 * meta["default_connectivity_radius"] * (1 - 1e-6)
+            # and beyond the end of the last axis, where LagrangeBench's cell list hashes no cell
+            assert (pads[0, :, 1] > meta["bounds"][1][1]).all()
     for key in ("case", "solver", "dim", "dx", "dt", "write_every", "t_end", "sequence_length_train",
                 "sequence_length_test", "num_trajs_train", "num_trajs_test", "num_particles_max",
                 "periodic_boundary_conditions", "bounds", "default_connectivity_radius", "vel_mean", "vel_std",
@@ -99,8 +114,19 @@ def test_lagrangebench_layout_and_metadata(tmp_path):
     np.testing.assert_allclose(meta["vel_mean"], vel.mean(0), rtol=1e-6, atol=1e-12)
     np.testing.assert_allclose(meta["vel_std"], vel.std(0), rtol=1e-6)
     np.testing.assert_allclose(meta["acc_std"], acc.std(0), rtol=1e-6)
-    assert meta["num_particles_max"] == max(shard(out, s, i)["kind"].shape[0] for s, n in
-                                            (("train", 3), ("valid", 1), ("test", 1)) for i in range(n))
+
+
+def test_padding_refused_where_it_cannot_be_hidden():
+    """A periodic dataset of trajectories of different sizes: LagrangeBench wraps every axis, so
+    no place is far from the fluid. One count, or no periodic axis, needs nothing refused."""
+    from torchsph.data.formats import check_padding
+
+    meta = dict(num_particles_train=[10, 12], num_particles_valid=[11], num_particles_test=[],
+                periodic_boundary_conditions=[True, False])
+    with pytest.raises(ValueError, match="10 to 12 particles and the domain is periodic.*--format native or gns"):
+        check_padding(meta)
+    check_padding({**meta, "num_particles_train": [11, 11]})
+    check_padding({**meta, "periodic_boundary_conditions": [False, False]})
 
 
 def test_periodic_statistics_use_the_minimum_image(tmp_path):
@@ -299,7 +325,7 @@ def test_lagrangebench_force_file_and_moving_wall_types(tmp_path, family, force)
         for r in ([0.3, 0.2], [0.5, 1.5]):
             np.testing.assert_allclose(np.asarray(fn(np.array(r))), force(r))
     with h5py.File(os.path.join(out, "train.h5")) as f:
-        types = set(np.unique(f["00000/particle_type"][:]).tolist())
+        types = set(np.unique(f["00000/particle_type"][:]).tolist()) - {-1}  # less the padding
     assert types == {"ldc_2d": {0, 1, 2}, "dam_break_2d": {0, 1}, "rpf_2d": {0}, "tgv_2d": {0}}[family]
 
 

@@ -20,7 +20,7 @@ from ..simulation import Simulation, SimulationDiverged
 from .config import SPLITS, GenerateConfig, trajectory_rng
 from ..io.progress import Progress
 from .families import FAMILIES
-from .formats import get_format, write_force_file
+from .formats import PAD, check_padding, get_format, write_force_file
 from .manifest import Manifest, merge_manifests
 from .paths import load_shard, shard_path
 from .stats import moments, statistics_from_moments
@@ -231,6 +231,8 @@ def assemble(cfg: GenerateConfig, out: str, world: int = 1, train_moments: Optio
         "num_trajs_valid": cfg.valid,
         "num_trajs_test": cfg.test,
         "num_particles_max": int(max(s["kind"].shape[0] for split in SPLITS for s in shards[split])),
+        # the real particles of each trajectory (walls too), before a format pads them
+        **{f"num_particles_{split}": [int(s["kind"].shape[0]) for s in shards[split]] for split in SPLITS},
         "periodic_boundary_conditions": [bool(x) for x in first["periodic"]],
         "bounds": [[float(lo), float(hi)] for lo, hi in zip(first["lower"], first["upper"])],
         "default_connectivity_radius": 1.5 * spacing,
@@ -242,8 +244,11 @@ def assemble(cfg: GenerateConfig, out: str, world: int = 1, train_moments: Optio
         "format": cfg.format,
     }
     fmt = get_format(cfg.format)
+    if fmt.pads:
+        check_padding(metadata)
+        metadata["pad_type"] = PAD
     for split in SPLITS:
-        fmt.write(out, split, shards[split], fmt.types)
+        fmt.write(out, split, shards[split], fmt.types, metadata)
     if fmt.force_file:
         write_force_file(out, make_scene(FAMILIES.lookup(cfg.family).scene, **json.loads(str(first["params"]))))
     atomic_json(os.path.join(out, "metadata.json"), metadata, sort_keys=True)
