@@ -43,7 +43,7 @@ def window_loss(model, case, trainer, params, state, samples) -> float:
 
 def train(dataset: str, steps: int = 50, batch_size: int = 2, rollout_steps: int = 20, lr: float = 1e-3,
           input_seq_length: int = 6, latent_size: int = 32, num_mp_steps: int = 4, backend: str = "jaxmd_vmap",
-          seed: int = 0, held_windows: int = 4, log=print) -> dict:
+          seed: int = 0, held_windows: int = 4, noise_std: float = 3e-4, log=print) -> dict:
     """Train a small GNS on ``dataset`` for ``steps`` steps with LagrangeBench's ``Trainer`` and
     roll it out on a validation trajectory with its ``infer``. Returns ``{"loss": [per step],
     "loss_before", "loss_after" (on ``held_windows`` fixed training windows), "rollout_mse",
@@ -68,7 +68,7 @@ def train(dataset: str, steps: int = 50, batch_size: int = 2, rollout_steps: int
                            cfg_neighbors={"backend": backend, "multiplier": 1.25})
     trainer = lb.Trainer(
         model, case, train_ds, valid_ds,
-        cfg_train={"batch_size": batch_size, "step_max": steps, "num_workers": 0,
+        cfg_train={"batch_size": batch_size, "step_max": steps, "num_workers": 0, "noise_std": noise_std,
                    "optimizer": {"lr_start": lr, "lr_final": lr * 0.1, "lr_decay_steps": max(steps, 1)}},
         cfg_eval={"n_rollout_steps": rollout_steps, "train": {"n_trajs": 1, "batch_size": batch_size},
                   "infer": {"batch_size": 1}},
@@ -90,15 +90,26 @@ def train(dataset: str, steps: int = 50, batch_size: int = 2, rollout_steps: int
         log(f"step {k:4d}  loss {value:.5g}")
     loss_after = window_loss(model, case, trainer, params, state, held)
     log(f"loss on {len(held)} fixed training windows (no noise): {loss_before:.5g} before, {loss_after:.5g} after")
+    def rollout(p, s):
+        metrics = lb.infer(model, case, valid_ds, params=p, state=s, n_rollout_steps=rollout_steps,
+                           cfg_eval_infer={"n_trajs": 1, "batch_size": 1, "metrics": ["mse"], "out_type": "none"})
+        return [float(v["mse"].mean()) for v in metrics.values()]
+
+    mse0 = rollout(params0, state0)  # the untrained model, for scale
     t0 = time.perf_counter()
-    metrics = lb.infer(model, case, valid_ds, params=params, state=state, n_rollout_steps=rollout_steps,
-                       cfg_eval_infer={"n_trajs": 1, "batch_size": 1, "metrics": ["mse"], "out_type": "none"})
+    mse = rollout(params, state)
     infer_s = time.perf_counter() - t0
-    mse = [float(v["mse"].mean()) for v in metrics.values()]
-    result = dict(loss=loss, loss_before=loss_before, loss_after=loss_after, rollout_mse=mse[0], rollout_steps=rollout_steps, train_s=train_s, infer_s=infer_s,
-                  steps=steps, batch_size=batch_size, backend=backend, jax=jax.__version__,
+    # LagrangeBench's MSE is a mean over every particle of the frame, the kinematic ones (walls,
+    # padding) included at zero error: over the trajectory's own particles it is larger by
+    # num_particles_max / N
+    n_real = meta.get("num_particles_valid", [meta["num_particles_max"]])[0]
+    result = dict(loss=loss, loss_before=loss_before, loss_after=loss_after, rollout_mse=mse[0],
+                  rollout_mse_unpadded=mse[0] * meta["num_particles_max"] / n_real, rollout_mse_untrained=mse0[0], rollout_steps=rollout_steps, train_s=train_s, infer_s=infer_s,
+                  steps=steps, batch_size=batch_size, backend=backend, noise_std=noise_std, jax=jax.__version__,
                   num_particles_max=meta["num_particles_max"])
-    log(f"rollout MSE over {rollout_steps} steps of a validation trajectory: {result['rollout_mse']:.4g}")
+    log(f"rollout MSE over {rollout_steps} steps of a validation trajectory: {result['rollout_mse']:.4g} as "
+        f"LagrangeBench reports it ({meta['num_particles_max']} particles a frame), "
+        f"{result['rollout_mse_unpadded']:.4g} over its own {n_real}; untrained: {mse0[0]:.4g}")
     log(f"training {train_s:.1f} s ({steps} steps, batch {batch_size}), rollout {infer_s:.1f} s")
     return result
 
@@ -113,6 +124,8 @@ def main(argv=None):
     ap.add_argument("--lr", type=float, default=1e-3, help="initial learning rate (decays 10x over the run)")
     ap.add_argument("--backend", default="jaxmd_vmap", choices=["jaxmd_vmap", "jaxmd_scan", "matscipy"],
                     help="LagrangeBench's neighbour-list backend")
+    ap.add_argument("--noise-std", type=float, default=3e-4,
+                    help="std of the random-walk noise on the input positions (LagrangeBench's default)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", help="also write the results to this JSON file")
     args = ap.parse_args(argv)
@@ -125,8 +138,10 @@ def main(argv=None):
         import lagrangebench  # noqa: F401
     except ImportError:
         ap.error("LagrangeBench is not installed: see docs/datasets.md, 'Training with LagrangeBench'")
+    if not args.noise_std >= 0:
+        ap.error(f"--noise-std must be >= 0, got {args.noise_std}")
     result = train(args.dataset, args.steps, args.batch_size, args.rollout_steps, args.lr, backend=args.backend,
-                   seed=args.seed)
+                   seed=args.seed, noise_std=args.noise_std)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=1)

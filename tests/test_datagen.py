@@ -116,6 +116,29 @@ def test_lagrangebench_layout_and_metadata(tmp_path):
     np.testing.assert_allclose(meta["acc_std"], acc.std(0), rtol=1e-6)
 
 
+@pytest.mark.parametrize("bounds", [[[-0.2, 2.2], [-0.2, 1.8]], [[0.0, 1.0], [0.0, 0.5], [-0.1, 0.3]],
+                                    [[0.0, 0.1], [0.0, 0.1]]])
+def test_padding_positions_are_out_of_reach(bounds):
+    """Brute force, in 2D and 3D and in a box narrower than the pads' lattice: every pad is more
+    than a connectivity radius from every point of the box and from every other pad, and its
+    last coordinate lies past the box's extent on that axis (out of LagrangeBench's cell list)."""
+    from torchsph.data.formats import pad_positions
+
+    r = 0.075
+    meta = dict(bounds=bounds, default_connectivity_radius=r, periodic_boundary_conditions=[False] * len(bounds))
+    pads = pad_positions(500, meta)
+    lo, hi = np.array(bounds).T
+    assert pads.shape == (500, len(bounds)) and np.isfinite(pads).all()
+    inside = np.random.default_rng(0).uniform(lo, hi, size=(4000, len(bounds)))
+    corners = np.array(np.meshgrid(*bounds)).reshape(len(bounds), -1).T
+    box = np.concatenate([inside, corners])
+    assert np.linalg.norm(pads[:, None] - box[None], axis=-1).min() > r
+    d = np.linalg.norm(pads[:, None] - pads[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    assert d.min() > r
+    assert (pads[:, -1] > max(hi[-1], hi[-1] - lo[-1])).all()
+
+
 def test_padding_refused_where_it_cannot_be_hidden():
     """A periodic dataset of trajectories of different sizes: LagrangeBench wraps every axis, so
     no place is far from the fluid. One count, or no periodic axis, needs nothing refused."""
@@ -351,3 +374,35 @@ def test_lagrangebench_loads_the_files(tmp_path, family, folder):
     key, features, target, neighbors = case.allocate(jax.random.PRNGKey(0), (pos, types))
     assert not bool(neighbors.did_buffer_overflow)
     assert all(np.isfinite(np.asarray(v)).all() for v in features.values())
+
+
+def _gns_loader():
+    """The data loader of the GNS trainer (geoelements/gns, a checkout on PYTHONPATH; it is not on
+    PyPI, where a package of the same name is something else)."""
+    try:
+        from gns import data_loader
+    except ImportError:
+        data_loader = None
+    if not hasattr(data_loader, "SamplesDataset"):
+        pytest.skip("the GNS trainer's loader (geoelements/gns, gns/data_loader.py) is not importable: "
+                    "put a checkout of it on PYTHONPATH")
+    return data_loader
+
+
+def test_gns_loader_batches_trajectories_of_different_sizes(tmp_path):
+    """GNS's own loader takes our npz with trajectories of different sizes: its collate
+    concatenates the windows along the particle axis, and every window comes back whole."""
+    dl = _gns_loader()
+    cfg, out, _ = make(tmp_path, format="gns", frames=8)
+    ours = TrajectoryDataset(out, "train", input_seq_length=6)
+    sizes = set()
+    for (pos, ptype, n_per), label in dl.get_data_loader_by_samples(os.path.join(out, "train.npz"), 6, batch_size=3,
+                                                                   shuffle=False):
+        assert pos.shape[0] == ptype.shape[0] == label.shape[0] == int(n_per.sum())
+        sizes.update(n_per.tolist())
+    assert len(sizes) > 1
+    first = next(iter(dl.SamplesDataset(os.path.join(out, "train.npz"), 6)))
+    window, target, kind = ours[0]
+    np.testing.assert_array_equal(first[0][0], window.numpy().transpose(1, 0, 2))
+    np.testing.assert_array_equal(first[1], target.numpy())
+    np.testing.assert_array_equal(first[0][1], kind.numpy())
