@@ -216,6 +216,66 @@ def test_gradients_reach_force_parameters_given_as_tensors():
     assert float(d_g[1]) == pytest.approx(float(fd_gy), rel=1e-5)
 
 
+def _final_state_loss(scene, source="DI", steps=3):
+    """A random weighting of the fluid's final positions and velocities after ``steps`` steps of
+    ``scene`` from its start moved off the lattice (converged solves)."""
+    sim = Simulation(scene, source=source, dt=0.002, solver=SolverConfig(**CONVERGED), dtype=torch.float64)
+    pos, vel = _start(sim)
+    sim.state = sim.state.replace(pos=pos, vel=vel)
+    for _ in range(steps):
+        sim.step()
+    st, f = sim.state, sim.state.fluid
+    g = torch.Generator().manual_seed(2)
+    wp, wv = (torch.randn(st.pos.shape, generator=g, dtype=torch.float64) for _ in range(2))
+    return (st.pos[f] * wp[f]).sum() + (st.vel[f] * wv[f]).sum()
+
+
+def _check_parameter(loss, value, eps):
+    """The derivative of ``loss`` at ``value`` along a fixed direction, by autograd and by
+    central differences."""
+    x = value.clone().requires_grad_(True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "requires_grad to a scalar" warning on the way
+        (grad,) = torch.autograd.grad(loss(x), x)
+    d = torch.linspace(1.0, 0.5, value.numel(), dtype=torch.float64).reshape(value.shape)
+    with torch.no_grad():
+        fd = (loss(value + eps * d) - loss(value - eps * d)) / (2 * eps)
+    return float((grad * d).sum()), float(fd)
+
+
+def test_gradients_reach_surface_tension_and_adhesion_coefficients():
+    """Akinci's cohesion-and-curvature coefficient gamma and adhesion coefficient beta as
+    tensors that require grad, in a dam break with walls (the adhesion's partners)."""
+    from torchsph import Gravity
+    from torchsph.forces import Adhesion, SurfaceTension
+
+    def loss(coeffs):
+        scene = make_scene("dam_break_2d", spacing=0.1)
+        scene.forces = [Gravity([0.0, -9.81]), SurfaceTension(coeffs[0]), Adhesion(coeffs[1])]
+        return _final_state_loss(scene)
+
+    ad, fd = _check_parameter(loss, torch.tensor([2.0, 5.0], dtype=torch.float64), eps=1e-5)
+    assert ad != 0 and ad == pytest.approx(fd, rel=1e-6)
+
+
+@pytest.mark.parametrize("motion", ["translation", "rotation"])
+def test_gradients_reach_wall_motion(motion):
+    """A piston's velocity (a vector) or a paddle's angular velocity that requires grad: it
+    moves the wall rows and sets their velocities, and the Akinci volumes follow the walls."""
+    from torchsph.boundary import Rotation, Translation
+
+    def loss(v):
+        scene = make_scene("hydrostatic", dim=2, spacing=0.1, depth=0.3, width=0.5)
+        wall = scene.boundary_pos
+        piston = (wall[:, 0] < 1e-9) & (wall[:, 1] > 1e-9)
+        scene.wall_motions = [(piston, Translation(v) if motion == "translation" else Rotation([0.0, 0.0], v))]
+        return _final_state_loss(scene)
+
+    value = torch.tensor([0.5, 0.1] if motion == "translation" else 0.5, dtype=torch.float64)
+    ad, fd = _check_parameter(loss, value, eps=1e-4)
+    assert ad != 0 and ad == pytest.approx(fd, rel=1e-5)
+
+
 def test_checkpointed_rollouts_give_the_same_gradient_with_less_memory():
     from torchsph.gradients import rollout
 

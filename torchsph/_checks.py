@@ -114,6 +114,11 @@ def check_device(device) -> "torch.device":
     return dev
 
 
+def parameter_value(x) -> float:
+    """A :func:`parameter`'s number (a tensor that requires grad, detached)."""
+    return float(x.detach()) if hasattr(x, "detach") else float(x)
+
+
 def parameter(name: str, value):
     """A force's scalar parameter: a tensor that requires grad is kept as it is (autograd then
     reaches it: docs/gradients.md), after the same check of its value; anything else is

@@ -4,7 +4,6 @@ exit policy)."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import List, Optional, Sequence
 
@@ -156,17 +155,18 @@ class Rotation(WallMotion):
         c = torch.as_tensor(self.centre, dtype=x.dtype, device=x.device)
         w = self._omega(t + 0.5 * dt, x.shape[1]).to(x)
         r = x - c
+        # in tensors, so that an omega that requires grad carries it into the positions
         if x.shape[1] == 2:
-            a = float(w[0]) * dt
-            cs, sn = math.cos(a), math.sin(a)
+            a = w[0] * dt
+            cs, sn = torch.cos(a), torch.sin(a)
             return c + torch.stack([cs * r[:, 0] - sn * r[:, 1], sn * r[:, 0] + cs * r[:, 1]], 1)
-        angle = float(w.norm()) * dt
-        if angle == 0.0:
+        norm = w.norm()
+        if float(norm.detach()) == 0.0:
             return x
-        k = w / w.norm()
+        angle, k = norm * dt, w / norm
         # Rodrigues' rotation formula
         kr = torch.cross(k.expand_as(r), r, dim=1)
-        return c + r * math.cos(angle) + kr * math.sin(angle) + k * (r @ k).unsqueeze(1) * (1 - math.cos(angle))
+        return c + r * torch.cos(angle) + kr * torch.sin(angle) + k * (r @ k).unsqueeze(1) * (1 - torch.cos(angle))
 
 
 # ----------------------------------------------------------------------- wall constraint

@@ -58,7 +58,7 @@ def _speed_limit(scene) -> float:
     g = max((abs(x) for f in scene.forces if isinstance(f, BodyForce) for x in f.g), default=0.0)
     height = max(u - lo for lo, u in zip(scene.domain.lower, scene.domain.upper))
     v0 = float(scene.fluid_vel.norm(dim=1).max()) if scene.num_fluid else 0.0
-    walls = [float(m.velocity_at(scene.boundary_pos[mask], t).norm(dim=1).max()) for mask, m in scene.wall_motions
+    walls = [float(m.velocity_at(scene.boundary_pos[mask], t).detach().norm(dim=1).max()) for mask, m in scene.wall_motions
              if bool(torch.as_tensor(mask).any()) for t in (0.0, 0.1, 0.25, 0.5, 1.0, 2.0)]
     return 10.0 * max(1.0, v0, math.sqrt(2 * g * height), *walls)
 

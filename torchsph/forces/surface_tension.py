@@ -26,6 +26,7 @@ from typing import Optional
 
 import torch
 
+from .._checks import parameter, parameter_value
 from . import register_force
 
 
@@ -72,8 +73,10 @@ def _mass_depth(force, ctx) -> float:
 
 
 def _coefficient(force, name: str) -> None:
-    value = float(getattr(force, name))
-    if not value >= 0:
+    """Check a coefficient: a number >= 0, or a 0-d tensor that requires grad (kept, so that
+    autograd reaches it: docs/gradients.md)."""
+    value = parameter(f"{force.name} {name}", getattr(force, name))
+    if not parameter_value(value) >= 0:
         raise ValueError(f"{force.name} {name} must be >= 0, got {getattr(force, name)!r}")
     object.__setattr__(force, name, value)
 
@@ -91,7 +94,7 @@ class SurfaceTension:
     acceleration. The curvature term has no mass in it and needs no such factor.
     """
 
-    gamma: float
+    gamma: float  # or a 0-d tensor that requires grad
     depth_2d: Optional[float] = None
 
     def __post_init__(self):
@@ -120,7 +123,7 @@ class Adhesion:
     ``depth_2d`` as for :class:`SurfaceTension` (the wall's pseudo-mass in 2D is per metre of
     depth too)."""
 
-    beta: float
+    beta: float  # or a 0-d tensor that requires grad
     depth_2d: Optional[float] = None
 
     def __post_init__(self):

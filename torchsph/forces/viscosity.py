@@ -10,7 +10,7 @@ from typing import Optional
 
 import torch
 
-from .._checks import check_choice, check_number, parameter
+from .._checks import check_choice, check_number, parameter, parameter_value
 from . import register_force
 
 WALL_CONDITIONS = ("no-slip", "free-slip")
@@ -26,11 +26,6 @@ def _sender_volume(ctx, walls: bool) -> torch.Tensor:
 
 
 FORMS = ("morris", "monaghan")
-
-
-def _value(x) -> float:
-    """A parameter's number (a tensor that requires grad, detached)."""
-    return float(x.detach()) if isinstance(x, torch.Tensor) else float(x)
 
 
 @register_force("viscosity")
@@ -64,14 +59,14 @@ class LaminarViscosity:
 
     def __post_init__(self):
         object.__setattr__(self, "nu", parameter("viscosity nu", self.nu))
-        if not _value(self.nu) >= 0:
+        if not parameter_value(self.nu) >= 0:
             raise ValueError(f"viscosity nu must be >= 0 m^2/s, got {self.nu!r}")
         check_choice("wall condition", self.walls, WALL_CONDITIONS)
         check_choice("viscosity form", self.form, FORMS)
 
     def max_dt(self, kernel) -> Optional[float]:
         """The explicit stability limit ``0.125 h^2 / nu`` (None for ``nu = 0``)."""
-        nu = _value(self.nu)
+        nu = parameter_value(self.nu)
         return STABILITY * kernel.h**2 / nu if nu > 0 else None
 
     def acceleration(self, ctx) -> torch.Tensor:
