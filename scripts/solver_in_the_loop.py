@@ -30,6 +30,7 @@ import torch
 
 from torchsph import Gravity, Simulation, SolverConfig, make_scene
 from torchsph.forces.viscosity import LaminarViscosity
+from torchsph.gradients import detach
 
 
 class LearnedCorrection(torch.nn.Module):
@@ -90,10 +91,10 @@ def corrected(args, correction, gradient):
 def run_from(sim, ref_pos, ref_vel, start, steps, dt):
     """``steps`` steps of ``sim`` from the reference state at step ``start``; the fluid's final
     positions and velocities."""
-    st = sim.state
+    st = detach(sim).state  # a new window: nothing of the last one's graph carries over
+    rows = (st.fluid.nonzero().squeeze(1),)
+    sim.state = st.replace(pos=st.pos.index_put(rows, ref_pos[start]), vel=st.vel.index_put(rows, ref_vel[start]))
     f = st.fluid
-    sim.state = st.replace(pos=st.pos.detach().index_put((f.nonzero().squeeze(1),), ref_pos[start]),
-                           vel=st.vel.detach().index_put((f.nonzero().squeeze(1),), ref_vel[start]))
     sim.t, sim.step_count = start * dt, start
     for _ in range(steps):
         sim.step()
@@ -115,6 +116,34 @@ def rollout_error(args, correction, ref_pos):
         for _ in range(args.steps):
             sim.step()
         return float(((sim.state.pos[f] - ref_pos[-1]) ** 2).sum(1).mean().sqrt()) / args.spacing
+
+
+class _Recorded:
+    """A force that hands on ``weight`` times ``force``'s acceleration and keeps the
+    acceleration itself on its fluid rows, once per step."""
+
+    def __init__(self, force, weight):
+        self.force, self.weight, self.seen = force, weight, []
+
+    def acceleration(self, ctx):
+        a = self.force.acceleration(ctx)
+        self.seen.append(a.detach()[ctx.state.fluid])
+        return self.weight * a
+
+
+def against_the_truth(args, correction):
+    """The learned acceleration against the viscous term it stands in for, along the reference
+    run (the correction recorded with weight 0, so the run is the reference):
+    ``|a_learned - a_viscous| / |a_viscous|`` over every fluid particle and step."""
+    scene = _scene(args.spacing, 0.0)
+    truth, learned = _Recorded(LaminarViscosity(args.nu_true), 1.0), _Recorded(correction, 0.0)
+    scene.forces = scene.forces + [truth, learned]
+    sim = Simulation(scene, source="DI", dt=args.dt, dtype=torch.float64, solver=_solver("adjoint"))
+    with torch.no_grad():
+        for _ in range(args.steps):
+            sim.step()
+    a_true, a_learned = torch.cat(truth.seen), torch.cat(learned.seen)
+    return float((a_learned - a_true).norm() / a_true.norm())
 
 
 def train(args, gradient, ref_pos, ref_vel, scales):
@@ -188,15 +217,17 @@ def main(argv=None):
         error = rollout_error(args, correction, ref_pos)
         first, last = sum(history[:10]) / len(history[:10]), sum(history[-10:]) / len(history[-10:])
         rows[mode] = dict(loss_first10=first, loss_last10=last, rollout_error=error, wall_s=wall,
+                          acceleration_error=against_the_truth(args, correction),
                           s_per_iteration=wall / len(history), graph_mib=saved / 2**20, history=history)
     print(f"\n{ref_pos.shape[1]} fluid particles, nu_true {args.nu_true}, {args.iterations} Adam iterations of "
           f"{args.window}-step windows, lr {args.lr}\n")
     print("| gradient | window loss, first 10 | last 10 | full run: rms position error (spacings) | "
-          "uncorrected | wall (s) | s / iteration | graph of one iteration (MiB) |")
-    print("|---|---|---|---|---|---|---|---|")
+          "uncorrected | learned vs viscous acceleration | wall (s) | s / iteration | graph of one iteration (MiB) |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for mode, r in rows.items():
         print(f"| {mode} | {r['loss_first10']:.3e} | {r['loss_last10']:.3e} | {r['rollout_error']:.4f} | "
-              f"{baseline:.4f} | {r['wall_s']:.1f} | {r['s_per_iteration']:.3f} | {r['graph_mib']:.1f} |")
+              f"{baseline:.4f} | {100 * r['acceleration_error']:.1f} % | {r['wall_s']:.1f} | "
+              f"{r['s_per_iteration']:.3f} | {r['graph_mib']:.1f} |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(dict(args=vars(args), baseline=baseline, rows=rows), f, indent=1)

@@ -313,6 +313,45 @@ def test_checkpointed_rollouts_give_the_same_gradient_with_less_memory():
     assert sim_ckpt.step_count == 6 and sim_ckpt.t == pytest.approx(sim_plain.t) and seen == [1, 2, 3, 4, 5, 6]
 
 
+def test_detach_starts_a_new_window_of_steps():
+    """Truncated back-propagation on one simulation, as a training loop does it: with the
+    iterations unrolled, the warm starts carry the last window's graph into the next solve, so
+    a second window's backward pass to a parameter both windows use reaches a freed graph
+    unless ``detach`` cuts it; after it, the second window's gradient is that of the same steps
+    from a fresh copy of the state and warm starts."""
+    import copy
+
+    from torchsph import Gravity
+    from torchsph.forces.viscosity import LaminarViscosity
+    from torchsph.gradients import detach
+
+    nu = torch.tensor(0.02, dtype=torch.float64, requires_grad=True)
+
+    def make():
+        scene = make_scene("dam_break_2d", **SCENES["dam_break_2d"])
+        scene.forces = [Gravity([0.0, -9.81]), LaminarViscosity(nu)]
+        return Simulation(scene, source="DI", dt=0.002, solver=FIXED, dtype=torch.float64)
+
+    def window(sim):
+        nu.grad = None
+        for _ in range(2):
+            sim.step()
+        (sim.state.pos[sim.state.fluid] ** 2).sum().backward()
+        return nu.grad.clone()
+
+    sim = make()
+    pos, vel = _start(sim)
+    sim.state = sim.state.replace(pos=pos, vel=vel)
+    window(sim)
+    with pytest.raises(RuntimeError, match="backward through the graph a second time"):
+        window(copy.copy(sim))
+    detach(sim)
+    twin = make()
+    twin.state, twin.warm = sim.state.clone(), {k: v.clone() for k, v in sim.warm.items()}
+    twin.t, twin.step_count = sim.t, sim.step_count
+    assert torch.equal(window(sim), window(twin))
+
+
 def test_the_finite_difference_check_helper():
     from torchsph.gradients import finite_difference_check
 

@@ -355,9 +355,39 @@ def test_aim_block_tiny():
     ("validate_wall_pressure.py", ["--spacings", "0.1,nan"], "--spacings: must be a finite number > 0"),
     ("validate_wall_pressure.py", ["--window", "-1"], "--window must be a time >= 0 s"),
     ("validate_wall_pressure.py", ["--sources", "XX"], "unknown source term 'XX'"),
+    ("train_lagrangebench.py", ["/nonexistent"], "holds no metadata.json"),
+    ("solver_in_the_loop.py", ["--window", "0"], "--window must be >= 1"),
+    ("solver_in_the_loop.py", ["--window", "50", "--steps", "10"], "longer than the reference run"),
+    ("solver_in_the_loop.py", ["--modes", "exact"], "--modes takes adjoint and/or unroll"),
+    ("bench_gradients.py", ["--every", "none,x"], "--every takes 'none' and positive integers"),
 ])
-def test_wall_pressure_scripts_refuse_bad_settings_before_running(script, args, message):
+def test_scripts_refuse_bad_settings_before_running(script, args, message):
     out = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", script), *args], capture_output=True,
                          text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
     assert out.stdout == ""
+
+
+def test_solver_in_the_loop_tiny(tmp_path):
+    """A few iterations in both gradient modes. The oracle: the adjoint and the unrolled
+    iterations give the same gradients, so both train the same network through the same
+    losses; the adjoint's graph is the smaller."""
+    path = tmp_path / "sil.json"
+    out = run_script("solver_in_the_loop.py", "--steps", "8", "--window", "2", "--iterations", "4",
+                     "--json", str(path))
+    assert "| adjoint |" in out.stdout and "| unroll |" in out.stdout
+    res = json.loads(path.read_text())
+    a, u = res["rows"]["adjoint"], res["rows"]["unroll"]
+    assert len(a["history"]) == 4 and all(x > 0 for x in a["history"])
+    for x, y in zip(a["history"], u["history"]):
+        assert x == pytest.approx(y, rel=1e-6)
+    assert a["graph_mib"] < u["graph_mib"]
+
+
+def test_bench_gradients_tiny(tmp_path):
+    path = tmp_path / "bg.json"
+    out = run_script("bench_gradients.py", "--spacing", "0.1", "--steps", "4", "--every", "none,2", "--json", str(path))
+    assert "| forward + backward | 2 |" in out.stdout
+    rows = json.loads(path.read_text())
+    assert [r["mode"] for r in rows] == ["forward", "backward", "backward"]
+    assert all(r["backward_s"] > 0 for r in rows[1:])

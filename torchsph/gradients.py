@@ -17,7 +17,17 @@ from typing import Callable, Optional, Sequence
 
 import torch
 
-__all__ = ["rollout", "finite_difference_check"]
+__all__ = ["detach", "rollout", "finite_difference_check"]
+
+
+def detach(sim):
+    """Cut ``sim`` from the graph of its past steps: its state and the warm-start pressures it
+    carries into the next solve (which the unrolled mode differentiates through), so that a
+    training loop can start a new window of steps from where a simulation is (truncated
+    back-propagation) without reaching into a graph it has freed. Returns ``sim``."""
+    sim.state = sim.state.detach()
+    sim.warm = {k: v.detach() for k, v in sim.warm.items()}
+    return sim
 
 
 def rollout(sim, steps: int, *, checkpoint_every: Optional[int] = None, dt: Optional[float] = None):

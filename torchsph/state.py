@@ -124,6 +124,10 @@ class ParticleState:
             out[name] = t.to(device=device, dtype=dtype) if t.is_floating_point() else t.to(device=device)
         return ParticleState(**out)
 
+    def detach(self) -> "ParticleState":
+        """The same state cut from any autograd graph (no copy)."""
+        return ParticleState(**{name: getattr(self, name).detach() for name in self._TENSORS})
+
     def clone(self) -> "ParticleState":
         return ParticleState(**{name: getattr(self, name).clone() for name in self._TENSORS})
 
