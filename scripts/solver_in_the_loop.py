@@ -175,6 +175,26 @@ def train(args, gradient, ref_pos, ref_vel, scales):
     return correction, history, wall, max(saved)
 
 
+def plot(results: dict, path: str) -> None:
+    """The window loss per iteration of each run in ``results`` ({label: the --json output}),
+    as a PNG (matplotlib, the 'figures' extra)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    for label, res in results.items():
+        for mode, row in res["rows"].items():
+            ax.semilogy(row["history"], lw=1, ls="-" if mode == "adjoint" else ":", label=f"{label}, {mode}")
+    ax.set_xlabel("training iteration")
+    ax.set_ylabel("window loss")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -188,6 +208,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--modes", default="adjoint,unroll", help="gradient modes to train with, in turn")
     ap.add_argument("--json", help="also write the results to this JSON file")
+    ap.add_argument("--plot", help="also plot the loss curves to this PNG (needs matplotlib)")
     args = ap.parse_args(argv)
     for name in ("spacing", "dt", "nu_true", "lr"):
         if not (math.isfinite(getattr(args, name)) and getattr(args, name) > 0):
@@ -228,9 +249,12 @@ def main(argv=None):
         print(f"| {mode} | {r['loss_first10']:.3e} | {r['loss_last10']:.3e} | {r['rollout_error']:.4f} | "
               f"{baseline:.4f} | {100 * r['acceleration_error']:.1f} % | {r['wall_s']:.1f} | "
               f"{r['s_per_iteration']:.3f} | {r['graph_mib']:.1f} |")
+    result = dict(args=vars(args), baseline=baseline, rows=rows)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(dict(args=vars(args), baseline=baseline, rows=rows), f, indent=1)
+            json.dump(result, f, indent=1)
+    if args.plot:
+        plot({f"spacing {args.spacing}": result}, args.plot)
     return 0
 
 

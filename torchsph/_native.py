@@ -189,17 +189,17 @@ def run_calls(fn, calls, threads: Optional[int] = None) -> list:
         return [fn(*args) for args in calls]
     futures = [pool(threads).submit(fn, *args) for args in calls]
     # the calls read the caller's buffers: none may still run when this returns or raises (the
-    # calling thread waits rather than taking a call itself: that measured slower here, with
-    # torch's worker thread spinning beside it)
+    # calling thread waits rather than taking a call itself, which competes with torch's worker
+    # thread that still spins after its last parallel op)
     for f in futures:
         f.exception()
     return [f.result() for f in futures]
 
 
 # the least work (pairs) a compiled pass is split between threads for: below it the passes run
-# on the calling thread. On this project's 2-core machine a pass over 110k pairs took half the
-# time on one thread (torch's own worker thread still spins after its last parallel op), 300k
-# pairs took the same on one or two, and 660k pairs 25 % less on two (docs/performance.md)
+# on the calling thread, since torch's own worker thread still spins after its last parallel op
+# and a small pass loses more to it than a second thread gains (the measured crossover is in
+# docs/performance.md, "Threads of the compiled passes")
 PARALLEL_MIN_PAIRS = 250_000
 
 

@@ -5,7 +5,8 @@ One public function, :func:`find_neighbors`, with private backends:
 * ``"cell_list"``: pure torch, batched, periodic, memory-bounded; the reference, and the
   default off the CPU.
 * ``"cell_list_compiled"``: the same grid, with the loop over candidates in C (compiled on first
-  use, see :mod:`torchsph._native`); the default on the CPU, 3.7-5.3x faster there.
+  use, see :mod:`torchsph._native`); the default on the CPU, several times faster there
+  (docs/performance.md).
 * ``"torch_cluster"``: torch-cluster's ``radius_graph`` where installed (non-periodic only).
 * ``"brute_force"``: all pairs, O(N^2) in chunks; the test oracle.
 
