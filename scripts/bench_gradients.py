@@ -2,9 +2,9 @@
 """Time and peak memory of a backward pass through many steps, against the forward run
 (docs/performance.md, "Gradients"): a dam break, the gradient of a weighting of the final fluid
 positions with respect to the initial velocities, without checkpoints and with
-``rollout(..., checkpoint_every=K)``. Each configuration runs in a fresh process, so that its
-peak resident memory (``ru_maxrss``) is its own; memory is reported as that peak less the
-process's resident memory once the simulation is set up.
+``rollout(..., checkpoint_every=K)``. Each configuration runs in a fresh process; memory is the
+most it holds allocated while it steps and back-propagates (glibc's ``mallinfo2``, sampled
+every millisecond) less what it holds once the simulation is set up and warmed up (Linux).
 
     python scripts/bench_gradients.py                       # 200 steps, K = none, 10, 50
     python scripts/bench_gradients.py --steps 400 --every none,20 --spacing 0.05
@@ -13,22 +13,50 @@ process's resident memory once the simulation is set up.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
-import resource
 import subprocess
 import sys
 import time
 
 
-def _rss_mib() -> float:
-    """This process's resident memory now (Linux /proc), MiB."""
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                      "fsmblks", "uordblks", "fordblks", "keepcost")]
 
 
-def _peak_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
+def _heap_mib() -> float:
+    """The bytes this process holds allocated now (glibc's mallinfo2: the heap's blocks in use
+    and the mmapped ones), MiB: torch's CPU tensors are allocated there, and unlike the
+    resident memory this drops when they are freed."""
+    libc = ctypes.CDLL("libc.so.6")
+    libc.mallinfo2.restype = _MallInfo2
+    m = libc.mallinfo2()
+    return (m.uordblks + m.hblkhd) / 2**20
+
+
+class _PeakHeap:
+    """The most memory this process held allocated while the ``with`` block runs, sampled every
+    millisecond by a thread."""
+
+    def __enter__(self):
+        import threading
+
+        self.peak, self._stop = _heap_mib(), threading.Event()
+
+        def watch():
+            while not self._stop.wait(0.001):
+                self.peak = max(self.peak, _heap_mib())
+
+        self._thread = threading.Thread(target=watch, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, _heap_mib())
 
 
 def one(spacing: float, steps: int, every, source: str, mode: str) -> dict:
@@ -43,25 +71,32 @@ def one(spacing: float, steps: int, every, source: str, mode: str) -> dict:
                      solver=SolverConfig(tol_di=1e-8, tol_vd=1e-8, tol_ps=1e-8, solver="cg", max_iter=500))
     f = sim.state.fluid
     weight = torch.randn(sim.state.pos.shape, dtype=torch.float64) * f.unsqueeze(1)
-    sim.step()  # warm up: first-call costs out of the timing
-    base = _rss_mib()
-    t0 = time.perf_counter()
-    if mode == "forward":
-        with torch.no_grad():
-            st = rollout(sim, steps)
-        forward, backward = time.perf_counter() - t0, 0.0
-    else:
-        vel = sim.state.vel.clone().requires_grad_(True)
-        sim.state = sim.state.replace(vel=vel)
-        st = rollout(sim, steps, checkpoint_every=every)
-        loss = (st.pos * weight).sum()
-        forward = time.perf_counter() - t0
-        t1 = time.perf_counter()
-        loss.backward()
-        backward = time.perf_counter() - t1
-        assert bool(torch.isfinite(vel.grad).all())
+    # warm up, out of the timing and the memory: first-call costs, and for checkpoints the
+    # first torch.utils.checkpoint call of a process, which imports torch._dynamo (seconds, and
+    # tens of MiB, once)
+    v = sim.state.vel.clone().requires_grad_(True)
+    sim.state = sim.state.replace(vel=v)
+    (rollout(sim, 1, checkpoint_every=every).pos * weight).sum().backward()
+    sim.state = sim.state.detach()
+    base = _heap_mib()
+    with _PeakHeap() as peak:
+        t0 = time.perf_counter()
+        if mode == "forward":
+            with torch.no_grad():
+                st = rollout(sim, steps)
+            forward, backward = time.perf_counter() - t0, 0.0
+        else:
+            vel = sim.state.vel.clone().requires_grad_(True)
+            sim.state = sim.state.replace(vel=vel)
+            st = rollout(sim, steps, checkpoint_every=every)
+            loss = (st.pos * weight).sum()
+            forward = time.perf_counter() - t0
+            t1 = time.perf_counter()
+            loss.backward()
+            backward = time.perf_counter() - t1
+            assert bool(torch.isfinite(vel.grad).all())
     return dict(particles=sim.state.num_particles, fluid=int(f.sum()), forward_s=forward, backward_s=backward,
-                peak_mib=_peak_mib() - base)
+                peak_mib=peak.peak - base)
 
 
 def main(argv=None):

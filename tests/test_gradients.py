@@ -313,6 +313,39 @@ def test_checkpointed_rollouts_give_the_same_gradient_with_less_memory():
     assert sim_ckpt.step_count == 6 and sim_ckpt.t == pytest.approx(sim_plain.t) and seen == [1, 2, 3, 4, 5, 6]
 
 
+@pytest.mark.parametrize("backward", [False, True])
+def test_a_dropped_graph_frees_its_operators(monkeypatch, backward):
+    """The adjoint solve's backward closure holds the step's operator; were the operator to
+    hold a tensor made after it (a cached pressure acceleration), the graph would hold itself
+    in a cycle Python's collector cannot see, and no step's graph would ever be freed (a
+    checkpointed rollout then kept every segment's recomputation). Dropping the graph, with or
+    without its backward pass, frees every operator of the steps."""
+    import gc
+    import weakref
+
+    from torchsph.pressure.iisph import IISPHOperator
+
+    made = []
+    init = IISPHOperator.__init__
+
+    def tracked(self, *args, **kw):
+        init(self, *args, **kw)
+        made.append(weakref.ref(self))
+
+    monkeypatch.setattr(IISPHOperator, "__init__", tracked)
+    sim = _sim("dam_break_2d", "VD+PS", SolverConfig(**CONVERGED))
+    pos, vel = _start(sim)
+    sim.state = sim.state.replace(pos=pos, vel=vel.requires_grad_(True))
+    for _ in range(2):
+        sim.step()
+    loss = (sim.state.pos ** 2).sum()
+    if backward:
+        loss.backward()
+    del loss, sim
+    gc.collect()
+    assert made and all(ref() is None for ref in made)
+
+
 def test_detach_starts_a_new_window_of_steps():
     """Truncated back-propagation on one simulation, as a training loop does it: with the
     iterations unrolled, the warm starts carry the last window's graph into the next solve, so

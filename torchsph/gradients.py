@@ -59,19 +59,20 @@ def rollout(sim, steps: int, *, checkpoint_every: Optional[int] = None, dt: Opti
         def segment(pos, vel, start=start, n=n, observers=observers, first=first):
             # a twin from the segment's start: a recomputation in the backward pass leaves the
             # simulation where the forward pass left it, and its observers see the steps once
+            forward = first[0]
+            first[0] = False
             twin = copy.copy(sim)
             twin._restore(start)
-            twin.observers = list(observers) if first[0] else []
-            first[0] = False
+            twin.observers = list(observers) if forward else []
             twin.state = twin.state.replace(pos=pos, vel=vel)
             for _ in range(n):
                 twin.step(dt)
-            segment.end = twin
+            if forward:  # what the simulation goes on with; not the twin, whose step caches would live on
+                segment.end = (twin.buffers, twin.t, twin.step_count)
             return twin.state.pos, twin.state.vel
 
         pos, vel = checkpoint(segment, sim.state.pos, sim.state.vel, use_reentrant=False)
-        end = segment.end
-        sim.buffers, sim.t, sim.step_count = end.buffers, end.t, end.step_count
+        sim.buffers, sim.t, sim.step_count = segment.end
         sim.state = sim.state.replace(pos=pos, vel=vel)
         done += n
     return sim.state

@@ -41,7 +41,13 @@ def _stamp(t: torch.Tensor):
 
 
 def _remember(t: torch.Tensor, value: torch.Tensor):
-    """An entry for :func:`_recall`: ``value`` made from ``t`` as it is now."""
+    """An entry for :func:`_recall`: ``value`` made from ``t`` as it is now; None (nothing
+    remembered) for a ``t`` or ``value`` on an autograd graph: the operator would then hold a
+    tensor made after it, and through the adjoint solve's closure (pressure/adjoint.py) its
+    graph would hold the operator, a cycle Python's collector cannot see through the graph,
+    which kept every step's graph alive."""
+    if t.requires_grad or value.requires_grad:
+        return None
     return t, _stamp(t), value
 
 
