@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import json
+import math
 import os
 import subprocess
 import sys
@@ -26,13 +27,24 @@ class _MallInfo2(ctypes.Structure):
                                                       "fsmblks", "uordblks", "fordblks", "keepcost")]
 
 
+def _mallinfo2():
+    """glibc's ``mallinfo2`` (glibc 2.33 or later), or None where there is none."""
+    try:
+        fn = ctypes.CDLL("libc.so.6").mallinfo2
+    except (OSError, AttributeError):
+        return None
+    fn.restype = _MallInfo2
+    return fn
+
+
+MALLINFO2 = _mallinfo2()
+
+
 def _heap_mib() -> float:
     """The bytes this process holds allocated now (glibc's mallinfo2: the heap's blocks in use
     and the mmapped ones), MiB: torch's CPU tensors are allocated there, and unlike the
     resident memory this drops when they are freed."""
-    libc = ctypes.CDLL("libc.so.6")
-    libc.mallinfo2.restype = _MallInfo2
-    m = libc.mallinfo2()
+    m = MALLINFO2()
     return (m.uordblks + m.hblkhd) / 2**20
 
 
@@ -64,7 +76,7 @@ def one(spacing: float, steps: int, every, source: str, mode: str) -> dict:
     import torch
 
     from torchsph import Simulation, SolverConfig, make_scene
-    from torchsph.gradients import rollout
+    from torchsph.gradients import detach, rollout
 
     torch.manual_seed(0)
     sim = Simulation(make_scene("dam_break_2d", spacing=spacing), source=source, dt=0.002, dtype=torch.float64,
@@ -77,7 +89,7 @@ def one(spacing: float, steps: int, every, source: str, mode: str) -> dict:
     v = sim.state.vel.clone().requires_grad_(True)
     sim.state = sim.state.replace(vel=v)
     (rollout(sim, 1, checkpoint_every=every).pos * weight).sum().backward()
-    sim.state = sim.state.detach()
+    detach(sim)
     base = _heap_mib()
     with _PeakHeap() as peak:
         t0 = time.perf_counter()
@@ -113,8 +125,15 @@ def main(argv=None):
         mode, every = args.one.split(":")
         print(json.dumps(one(args.spacing, args.steps, None if every == "none" else int(every), args.source, mode)))
         return 0
-    if not (args.spacing > 0 and args.steps >= 1):
-        ap.error("--spacing must be > 0 and --steps >= 1")
+    if MALLINFO2 is None:
+        ap.error("this benchmark reads the allocated memory with glibc's mallinfo2 (Linux, glibc 2.33 or later), "
+                 "which this system lacks")
+    if not (math.isfinite(args.spacing) and args.spacing > 0 and args.steps >= 1):
+        ap.error(f"--spacing must be a finite number > 0 and --steps >= 1, got {args.spacing} and {args.steps}")
+    from torchsph.pressure import SOURCE_TERMS
+
+    if args.source not in SOURCE_TERMS:
+        ap.error(f"unknown --source {args.source!r}; choose from {', '.join(sorted(SOURCE_TERMS))}")
     try:
         intervals = [None if e == "none" else int(e) for e in args.every.split(",")]
     except ValueError:
@@ -126,7 +145,9 @@ def main(argv=None):
     for mode, every in [("forward", None)] + [("backward", e) for e in intervals]:
         cmd = [sys.executable, __file__, "--one", f"{mode}:{every or 'none'}", "--spacing", str(args.spacing),
                "--steps", str(args.steps), "--source", args.source]
-        out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        out = subprocess.run(cmd, capture_output=True, text=True)
+        if out.returncode:
+            sys.exit(f"{' '.join(cmd[2:5])} failed:\n{out.stderr[-3000:]}")
         r = json.loads(out.stdout.strip().splitlines()[-1])
         r.update(mode=mode, every=every)
         rows.append(r)

@@ -14,7 +14,7 @@ against the reference there; Adam updates the network. The gradient runs back th
 step with the adjoint pressure solves, and once more with the solves' iterations unrolled, for
 the time and memory the adjoint saves.
 
-    python scripts/solver_in_the_loop.py                 # a few minutes here
+    python scripts/solver_in_the_loop.py                 # about 1.5 min here
     python scripts/solver_in_the_loop.py --iterations 100 --modes adjoint
 """
 
@@ -78,7 +78,7 @@ def reference(args):
         sim.step()
         pos.append(sim.state.pos[f])
         vel.append(sim.state.vel[f])
-    return torch.stack(pos), torch.stack(vel), sim
+    return torch.stack(pos), torch.stack(vel)
 
 
 def corrected(args, correction, gradient):
@@ -151,7 +151,7 @@ def train(args, gradient, ref_pos, ref_vel, scales):
     correction = LearnedCorrection(2, *scales).double()
     opt = torch.optim.Adam(correction.parameters(), lr=args.lr)
     sim = corrected(args, correction, gradient)
-    starts = torch.randint(0, args.steps - args.window + 1, (args.iterations,), generator=torch.Generator().manual_seed(1))
+    starts = torch.randint(0, args.steps - args.window + 1, (args.iterations,), generator=torch.Generator().manual_seed(args.seed + 1))
     history, saved = [], []
     t0 = time.perf_counter()
     for it, s in enumerate(starts.tolist()):
@@ -223,7 +223,7 @@ def main(argv=None):
         ap.error(f"--modes takes adjoint and/or unroll, got {args.modes!r}")
 
     t0 = time.perf_counter()
-    ref_pos, ref_vel, ref_sim = reference(args)
+    ref_pos, ref_vel = reference(args)
     ref_s = time.perf_counter() - t0
     # the flow's scales, for the network's inputs: its largest speed, and the largest
     # Laplacian term the reference's viscosity would see at that speed over a spacing

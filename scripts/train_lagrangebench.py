@@ -19,6 +19,7 @@ import argparse
 import contextlib
 import io
 import json
+import math
 import os
 import re
 import sys
@@ -56,14 +57,14 @@ def train(dataset: str, steps: int = 50, batch_size: int = 2, rollout_steps: int
     valid_ds = lb.data.H5Dataset("valid", dataset, input_seq_length=input_seq_length,
                                  extra_seq_length=rollout_steps, nl_backend=backend)
     meta = train_ds.metadata
-    bounds = [hi - lo for lo, hi in meta["bounds"]]
+    box = [hi - lo for lo, hi in meta["bounds"]]
 
     def gns(x):
         return lb.models.GNS(particle_dimension=meta["dim"], latent_size=latent_size, blocks_per_step=2,
                              num_mp_steps=num_mp_steps, particle_type_embedding_size=8)(x)
 
     model = hk.without_apply_rng(hk.transform_with_state(gns))
-    case = lb.case_builder(box=bounds, metadata=meta, input_seq_length=input_seq_length,
+    case = lb.case_builder(box=box, metadata=meta, input_seq_length=input_seq_length,
                            external_force_fn=train_ds.external_force_fn,
                            cfg_neighbors={"backend": backend, "multiplier": 1.25})
     trainer = lb.Trainer(
@@ -90,6 +91,7 @@ def train(dataset: str, steps: int = 50, batch_size: int = 2, rollout_steps: int
         log(f"step {k:4d}  loss {value:.5g}")
     loss_after = window_loss(model, case, trainer, params, state, held)
     log(f"loss on {len(held)} fixed training windows (no noise): {loss_before:.5g} before, {loss_after:.5g} after")
+
     def rollout(p, s):
         metrics = lb.infer(model, case, valid_ds, params=p, state=s, n_rollout_steps=rollout_steps,
                            cfg_eval_infer={"n_trajs": 1, "batch_size": 1, "metrics": ["mse"], "out_type": "none"})
@@ -140,6 +142,14 @@ def main(argv=None):
         ap.error("LagrangeBench is not installed: see docs/datasets.md, 'Training with LagrangeBench'")
     if not args.noise_std >= 0:
         ap.error(f"--noise-std must be >= 0, got {args.noise_std}")
+    if not (math.isfinite(args.lr) and args.lr > 0):
+        ap.error(f"--lr must be a finite number > 0, got {args.lr}")
+    meta = json.load(open(os.path.join(args.dataset, "metadata.json")))
+    if not meta.get("num_trajs_valid"):
+        ap.error(f"{args.dataset} has no validation trajectory to roll out: generate it with --valid 1 or more")
+    if meta["sequence_length_train"] + 1 < 6 + args.rollout_steps:
+        ap.error(f"--rollout-steps {args.rollout_steps} with 6 input frames needs trajectories of "
+                 f"{6 + args.rollout_steps} frames; these have {meta['sequence_length_train'] + 1}")
     result = train(args.dataset, args.steps, args.batch_size, args.rollout_steps, args.lr, backend=args.backend,
                    seed=args.seed, noise_std=args.noise_std)
     if args.json:

@@ -86,13 +86,17 @@ def test_lagrangebench_layout_and_metadata(tmp_path):
             assert (ptype[n:] == -1).all() and (ptype[:n] >= 0).all()  # padding at the end, as LagrangeBench pads
             pads = pos[:, n:]
             assert (pads == pads[:1]).all()  # at rest
-            # brute force: no padding particle within a connectivity radius of any other particle
-            everything = pos[:].reshape(-1, 2)
-            d = np.linalg.norm(pads[0][:, None, :] - everything[None, :, :], axis=-1)
-            d[d == 0] = np.inf  # itself, in every frame
-            assert d.min() > 2 * meta["default_connectivity_radius"] * (1 - 1e-6)
-            # and beyond the end of the last axis, where LagrangeBench's cell list hashes no cell
-            assert (pads[0, :, 1] > meta["bounds"][1][1]).all()
+            # brute force: no padding particle within a connectivity radius of a real particle
+            # in any frame, or of another padding particle
+            r = meta["default_connectivity_radius"]
+            real_xy = pos[:, :n].reshape(-1, 2)
+            assert np.linalg.norm(pads[0][:, None, :] - real_xy[None, :, :], axis=-1).min() > r
+            d = np.linalg.norm(pads[0][:, None, :] - pads[0][None, :, :], axis=-1)
+            np.fill_diagonal(d, np.inf)
+            assert d.min() > r
+            # and past the box's extent on the last axis, where LagrangeBench's cell list hashes no cell
+            lo, hi = meta["bounds"][1]
+            assert (pads[0, :, 1] > max(hi, hi - lo)).all()
     for key in ("case", "solver", "dim", "dx", "dt", "write_every", "t_end", "sequence_length_train",
                 "sequence_length_test", "num_trajs_train", "num_trajs_test", "num_particles_max",
                 "periodic_boundary_conditions", "bounds", "default_connectivity_radius", "vel_mean", "vel_std",

@@ -258,20 +258,26 @@ def test_gradients_reach_surface_tension_and_adhesion_coefficients():
     assert ad != 0 and ad == pytest.approx(fd, rel=1e-6)
 
 
-@pytest.mark.parametrize("motion", ["translation", "rotation"])
+@pytest.mark.parametrize("motion", ["translation", "rotation", "belt", "rotation_3d_from_rest"])
 def test_gradients_reach_wall_motion(motion):
-    """A piston's velocity (a vector) or a paddle's angular velocity that requires grad: it
-    moves the wall rows and sets their velocities, and the Akinci volumes follow the walls."""
-    from torchsph.boundary import Rotation, Translation
+    """A piston's velocity (a vector), a paddle's angular velocity (2D; 3D from rest, where the
+    rotation's axis is not yet defined) or a belt's velocity that requires grad: it moves the
+    wall rows and sets their velocities, and the Akinci volumes follow the walls."""
+    from torchsph.boundary import Belt, Rotation, Translation
+
+    dim = 3 if motion.endswith("3d_from_rest") else 2
+    make = {"translation": Translation, "belt": Belt, "rotation": lambda v: Rotation([0.0, 0.0], v),
+            "rotation_3d_from_rest": lambda v: Rotation([0.0, 0.0, 0.0], v)}[motion]
 
     def loss(v):
-        scene = make_scene("hydrostatic", dim=2, spacing=0.1, depth=0.3, width=0.5)
+        scene = make_scene("hydrostatic", dim=dim, spacing=0.1, depth=0.3, width=0.5)
         wall = scene.boundary_pos
         piston = (wall[:, 0] < 1e-9) & (wall[:, 1] > 1e-9)
-        scene.wall_motions = [(piston, Translation(v) if motion == "translation" else Rotation([0.0, 0.0], v))]
-        return _final_state_loss(scene)
+        scene.wall_motions = [(piston, make(v))]
+        return _final_state_loss(scene, steps=2 if dim == 3 else 3)
 
-    value = torch.tensor([0.5, 0.1] if motion == "translation" else 0.5, dtype=torch.float64)
+    value = torch.tensor({"translation": [0.5, 0.1], "belt": [0.0, 0.3], "rotation": 0.5,
+                          "rotation_3d_from_rest": [0.0, 0.0, 0.0]}[motion], dtype=torch.float64)
     ad, fd = _check_parameter(loss, value, eps=1e-4)
     assert ad != 0 and ad == pytest.approx(fd, rel=1e-5)
 
@@ -352,8 +358,6 @@ def test_detach_starts_a_new_window_of_steps():
     a second window's backward pass to a parameter both windows use reaches a freed graph
     unless ``detach`` cuts it; after it, the second window's gradient is that of the same steps
     from a fresh copy of the state and warm starts."""
-    import copy
-
     from torchsph import Gravity
     from torchsph.forces.viscosity import LaminarViscosity
     from torchsph.gradients import detach
@@ -377,7 +381,7 @@ def test_detach_starts_a_new_window_of_steps():
     sim.state = sim.state.replace(pos=pos, vel=vel)
     window(sim)
     with pytest.raises(RuntimeError, match="backward through the graph a second time"):
-        window(copy.copy(sim))
+        window(sim)  # (its steps ran: the state moves on, and the twin below starts from there)
     detach(sim)
     twin = make()
     twin.state, twin.warm = sim.state.clone(), {k: v.clone() for k, v in sim.warm.items()}

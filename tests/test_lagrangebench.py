@@ -58,7 +58,7 @@ def test_trainer_trains_and_infer_rolls_out(tmp_path, family):
     res = _script().train(out, steps=20, batch_size=2, rollout_steps=ROLLOUT, log=lambda *a: None)
     assert len(res["loss"]) == 21 and all(math.isfinite(x) for x in res["loss"])
     assert res["loss_after"] < res["loss_before"], res
-    assert math.isfinite(res["rollout_mse"]) and res["rollout_mse_unpadded"] >= res["rollout_mse"]
+    assert math.isfinite(res["rollout_mse"]) and math.isfinite(res["rollout_mse_untrained"])
 
 
 def _strip(src: str, dst: str, index: int) -> int:

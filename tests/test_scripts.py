@@ -356,6 +356,7 @@ def test_aim_block_tiny():
     ("validate_wall_pressure.py", ["--window", "-1"], "--window must be a time >= 0 s"),
     ("validate_wall_pressure.py", ["--sources", "XX"], "unknown source term 'XX'"),
     ("train_lagrangebench.py", ["/nonexistent"], "holds no metadata.json"),
+    ("bench_gradients.py", ["--source", "XX"], "unknown --source 'XX'"),
     ("solver_in_the_loop.py", ["--window", "0"], "--window must be >= 1"),
     ("solver_in_the_loop.py", ["--window", "50", "--steps", "10"], "longer than the reference run"),
     ("solver_in_the_loop.py", ["--modes", "exact"], "--modes takes adjoint and/or unroll"),
@@ -385,6 +386,12 @@ def test_solver_in_the_loop_tiny(tmp_path):
 
 
 def test_bench_gradients_tiny(tmp_path):
+    import ctypes
+
+    try:
+        ctypes.CDLL("libc.so.6").mallinfo2
+    except (OSError, AttributeError):
+        pytest.skip("bench_gradients.py reads the allocated memory with glibc's mallinfo2, absent here")
     path = tmp_path / "bg.json"
     out = run_script("bench_gradients.py", "--spacing", "0.1", "--steps", "4", "--every", "none,2", "--json", str(path))
     assert "| forward + backward | 2 |" in out.stdout

@@ -162,7 +162,8 @@ class Rotation(WallMotion):
             return c + torch.stack([cs * r[:, 0] - sn * r[:, 1], sn * r[:, 0] + cs * r[:, 1]], 1)
         norm = w.norm()
         if float(norm.detach()) == 0.0:
-            return x
+            # at rest; x + dt (w x r) has the rotation's derivative in w there (0 in value)
+            return x + torch.cross((dt * w).expand_as(r), r, dim=1)
         angle, k = norm * dt, w / norm
         # Rodrigues' rotation formula
         kr = torch.cross(k.expand_as(r), r, dim=1)

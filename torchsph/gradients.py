@@ -6,8 +6,11 @@ autograd graph of its steps; each pressure solve is differentiated implicitly
 (``SolverConfig.gradient = "adjoint"``), so a step's graph holds a few operator applications
 whatever the iteration count. Over many steps the graph still grows with the steps:
 :func:`rollout` with ``checkpoint_every = K`` keeps only the state at the start of every K
-steps and recomputes each segment's graph in the backward pass (``torch.utils.checkpoint``),
-so memory grows with the number of segments, at the price of running every step twice.
+steps and recomputes each segment's saved tensors in the backward pass
+(``torch.utils.checkpoint``), at the price of running every step twice. What the adjoint
+solve's backward closure holds (each step's operator) is not a saved tensor and stays, so
+memory still grows with the steps, at about half the rate (docs/performance.md, "Gradients").
+:func:`detach` cuts a simulation from its past steps' graph, for truncated back-propagation.
 """
 
 from __future__ import annotations

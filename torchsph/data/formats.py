@@ -77,8 +77,9 @@ def pad_positions(count: int, meta: dict) -> np.ndarray:
     """Where ``count`` padding particles sit, ``[count, d]``: on a lattice two connectivity radii
     apart beyond the upper end of the domain's last axis, so that no neighbour search pairs
     them with a real particle or with each other. LagrangeBench's cell list hashes a particle
-    by ``floor(x / cell)`` over the box from 0, so a cell index past the last axis's end hashes
-    beyond the last cell and the pad is left out of the list altogether.
+    by the integer parts of ``x / cell``, ``ix + nx iy (+ nx ny iz)``, over the box from 0: a
+    last-axis index past the last row puts the hash beyond the last cell whatever the other
+    indices (within a row of the box here), and the pad is left out of the list altogether.
 
     LagrangeBench makes every axis periodic where one is, and then no place in the box is far
     from the fluid: :func:`check_padding` refuses a periodic dataset whose counts differ."""

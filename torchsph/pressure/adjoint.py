@@ -49,13 +49,9 @@ class _Adjoint(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad):
-        # the closure holds the step's operator, whose tensors lead back to this node: a cycle
-        # through the graph that Python's collector cannot see, so it is cut here, once used
-        # (else every backward pass, a checkpoint's recomputation above all, would keep its
-        # step's operator alive)
-        solve = ctx.backward_solve
-        del ctx.backward_solve
-        return solve(grad), None
+        # (the closure holds the step's operator: nothing the operator holds may be made from
+        # this node's output, or the graph would hold itself: IISPHOperator.acceleration)
+        return ctx.backward_solve(grad), None
 
 
 def needs_graph(op, rhs: torch.Tensor) -> bool:

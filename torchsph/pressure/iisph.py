@@ -41,13 +41,7 @@ def _stamp(t: torch.Tensor):
 
 
 def _remember(t: torch.Tensor, value: torch.Tensor):
-    """An entry for :func:`_recall`: ``value`` made from ``t`` as it is now; None (nothing
-    remembered) for a ``t`` or ``value`` on an autograd graph: the operator would then hold a
-    tensor made after it, and through the adjoint solve's closure (pressure/adjoint.py) its
-    graph would hold the operator, a cycle Python's collector cannot see through the graph,
-    which kept every step's graph alive."""
-    if t.requires_grad or value.requires_grad:
-        return None
+    """An entry for :func:`_recall`: ``value`` made from ``t`` as it is now."""
     return t, _stamp(t), value
 
 
@@ -104,7 +98,12 @@ class IISPHOperator:
         a = _recall(self._acc, p)
         if a is None:
             a = self._pressure_acceleration(p * self.inv_rho2, p)
-            self._acc = _remember(p, a)
+            # not a p on the graph: the adjoint solve's backward closure holds this operator
+            # (pressure/adjoint.py), so a p made from its output would make the graph hold
+            # itself, a cycle the collector cannot see through the graph (no step's graph
+            # would ever be freed)
+            if not p.requires_grad:
+                self._acc = _remember(p, a)
         return a
 
     @property
