@@ -410,3 +410,22 @@ def test_gns_loader_batches_trajectories_of_different_sizes(tmp_path):
     np.testing.assert_array_equal(first[0][0], window.numpy().transpose(1, 0, 2))
     np.testing.assert_array_equal(first[1], target.numpy())
     np.testing.assert_array_equal(first[0][1], kind.numpy())
+
+
+def test_the_bounds_hold_every_member_of_a_family_whose_domain_varies(tmp_path):
+    """The drops size their domain by the drop height: the metadata's box is the union of the
+    members' domains, so that it holds every particle of every trajectory (LagrangeBench's
+    cell list drops what lies past it), and the padding sits past all of them."""
+    cfg, out, _ = make(tmp_path, family="drop_2d", spacing=0.06, train=3, valid=1, test=1, frames=3, batch=5)
+    meta = json.load(open(os.path.join(out, "metadata.json")))
+    uppers = {float(shard(out, s, i)["upper"][1]) for s, n in (("train", 3), ("valid", 1), ("test", 1))
+              for i in range(n)}
+    assert len(uppers) > 1 and meta["bounds"][1][1] == max(uppers)
+    lo, hi = np.array(meta["bounds"]).T
+    with h5py.File(os.path.join(out, "train.h5"), "r") as f:
+        for key in f:
+            pos, ptype = f[key]["position"][:], f[key]["particle_type"][:]
+            real = pos[:, ptype != -1]
+            assert (real >= lo - 1e-6).all() and (real <= hi + 1e-6).all()
+            if (ptype == -1).any():
+                assert pos[:, ptype == -1, 1].min() > hi[1] + meta["default_connectivity_radius"]

@@ -199,6 +199,20 @@ def _generate(cfg: GenerateConfig, out: str, rank: int, world: int, progress: bo
 # ------------------------------------------------------------------------------ assembly
 
 
+def _bounds(shards: List[dict]):
+    """The dataset's box ``(lower, upper)``: the smallest that holds every member's domain (a
+    family may size its domain per member, as the drops do with their height), so that the
+    metadata's ``bounds`` hold every particle of every trajectory. A periodic domain is the
+    periodic box itself, so its members must share it."""
+    lower = np.min([s["lower"] for s in shards], axis=0)
+    upper = np.max([s["upper"] for s in shards], axis=0)
+    if bool(np.any(shards[0]["periodic"])) and any(
+            not (np.array_equal(s["lower"], lower) and np.array_equal(s["upper"], upper)) for s in shards):
+        raise ValueError("the members of this periodic family have different domains, and a dataset has one periodic "
+                         "box: give the family's scene a fixed domain size")
+    return lower, upper
+
+
 def assemble(cfg: GenerateConfig, out: str, world: int = 1, train_moments: Optional[np.ndarray] = None) -> dict:
     """Merge the ranks' manifests and write the requested format and its metadata.
 
@@ -209,7 +223,8 @@ def assemble(cfg: GenerateConfig, out: str, world: int = 1, train_moments: Optio
     first = next(s for split in SPLITS for s in shards[split])
     dim = first["position"].shape[-1]
     spacing = float(first["spacing"])
-    size = float(np.max(first["upper"] - first["lower"]))
+    lower, upper = _bounds([s for split in SPLITS for s in shards[split]])
+    size = float(np.max(upper - lower))
     if train_moments is None or train_moments[0, 0].max() == 0:
         train_moments = moments(shards["train"] or shards["valid"] or shards["test"], dim)
     stats = statistics_from_moments(train_moments, size)
@@ -234,7 +249,7 @@ def assemble(cfg: GenerateConfig, out: str, world: int = 1, train_moments: Optio
         # the real particles of each trajectory (walls too), before a format pads them
         **{f"num_particles_{split}": [int(s["kind"].shape[0]) for s in shards[split]] for split in SPLITS},
         "periodic_boundary_conditions": [bool(x) for x in first["periodic"]],
-        "bounds": [[float(lo), float(hi)] for lo, hi in zip(first["lower"], first["upper"])],
+        "bounds": [[float(lo), float(hi)] for lo, hi in zip(lower, upper)],
         "default_connectivity_radius": 1.5 * spacing,
         **stats,
         "seed": cfg.seed,
