@@ -18,7 +18,7 @@ import time
 import torch
 
 from torchsph import Simulation, SolverConfig
-from torchsph.gradients import rollout
+from torchsph.gradients import SavedBytes, rollout
 from torchsph.scenes.files import scene_from_dict
 
 SCENE = {"name": "throw", "dim": 2, "spacing": 0.04,
@@ -38,15 +38,9 @@ def landing(v0, t_end, dt, every):
 
 
 def saved_bytes(fn):
-    total = [0]
-
-    def pack(t):
-        total[0] += t.numel() * t.element_size()
-        return t
-
-    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+    with SavedBytes() as saved:
         fn()
-    return total[0]
+    return saved.bytes
 
 
 def main(argv=None):

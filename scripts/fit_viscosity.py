@@ -20,6 +20,7 @@ import torch
 
 from torchsph import Simulation, SolverConfig, make_scene
 from torchsph.forces.viscosity import LaminarViscosity
+from torchsph.gradients import SavedBytes
 
 
 def trajectory(nu, steps, dt, spacing, gradient):
@@ -60,15 +61,9 @@ def fit(args, gradient):
 
     opt.step(closure)
     history.append((len(history), history[-1][1], float(log_nu.detach().exp())))
-    saved = [0]  # the bytes autograd keeps for one evaluation's backward pass
-
-    def pack(t):
-        saved[0] += t.numel() * t.element_size()
-        return t
-
-    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+    with SavedBytes() as saved:  # the bytes autograd keeps for one evaluation's backward pass
         trajectory(log_nu.exp(), args.steps, args.dt, args.spacing, gradient)
-    history.append(saved[0])
+    history.append(saved.bytes)
     wall = time.perf_counter() - t0
     return history, wall
 

@@ -30,7 +30,7 @@ import torch
 
 from torchsph import Gravity, Simulation, SolverConfig, make_scene
 from torchsph.forces.viscosity import LaminarViscosity
-from torchsph.gradients import detach
+from torchsph.gradients import SavedBytes, detach
 
 
 class LearnedCorrection(torch.nn.Module):
@@ -156,19 +156,13 @@ def train(args, gradient, ref_pos, ref_vel, scales):
     t0 = time.perf_counter()
     for it, s in enumerate(starts.tolist()):
         opt.zero_grad()
-        count = [0]
-
-        def pack(t, count=count):
-            count[0] += t.numel() * t.element_size()
-            return t
-
-        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        with SavedBytes() as count:
             pos, vel = run_from(sim, ref_pos, ref_vel, s, args.window, args.dt)
             loss = window_loss(pos, vel, ref_pos, ref_vel, s + args.window, args)
         loss.backward()
         opt.step()
         history.append(loss.item())
-        saved.append(count[0])
+        saved.append(count.bytes)
         if it % 10 == 0 or it == args.iterations - 1:
             print(f"  [{gradient}] iteration {it:4d}: window loss {history[-1]:.4e}", flush=True)
     wall = time.perf_counter() - t0

@@ -150,19 +150,15 @@ def test_the_adjoint_gradient_with_a_wall_term_equals_finite_differences(model, 
 
 def _saved_bytes(solver, steps=2):
     """Bytes autograd keeps for the backward pass of ``steps`` steps (saved-tensor hooks)."""
-    total = [0]
-
-    def pack(t):
-        total[0] += t.numel() * t.element_size()
-        return t
+    from torchsph.gradients import SavedBytes
 
     sim = _sim("dam_break_2d", "DI", solver)
     pos, vel = _start(sim)
     sim.state = sim.state.replace(vel=vel.requires_grad_(True), pos=pos)
-    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+    with SavedBytes() as saved:
         for _ in range(steps):
             sim.step()
-    return total[0]
+    return saved.bytes
 
 
 def test_the_adjoint_keeps_memory_independent_of_the_iterations():
@@ -283,7 +279,7 @@ def test_gradients_reach_wall_motion(motion):
 
 
 def test_checkpointed_rollouts_give_the_same_gradient_with_less_memory():
-    from torchsph.gradients import rollout
+    from torchsph.gradients import SavedBytes, rollout
 
     def run(every, count=None):
         sim = _sim("dam_break_2d", "VD+PS", SolverConfig(**CONVERGED))
@@ -299,17 +295,11 @@ def test_checkpointed_rollouts_give_the_same_gradient_with_less_memory():
                     seen.append(sim.step_count)
 
             sim.add_observer(Count())
-        saved = [0]
-
-        def pack(t):
-            saved[0] += t.numel() * t.element_size()
-            return t
-
-        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        with SavedBytes() as saved:
             st = rollout(sim, 6, checkpoint_every=every)
             loss = (st.pos[st.fluid] ** 2).sum()
         (g,) = torch.autograd.grad(loss, vel)
-        return g, saved[0], sim, seen
+        return g, saved.bytes, sim, seen
 
     g_plain, mem_plain, sim_plain, _ = run(None)
     g_ckpt, mem_ckpt, sim_ckpt, seen = run(2, count=True)

@@ -20,7 +20,27 @@ from typing import Callable, Optional, Sequence
 
 import torch
 
-__all__ = ["detach", "rollout", "finite_difference_check"]
+__all__ = ["SavedBytes", "detach", "rollout", "finite_difference_check"]
+
+
+class SavedBytes:
+    """The bytes autograd saves for the backward pass while the ``with`` block runs, as its
+    saved-tensor hooks see them (each tensor as often as it is saved; what an autograd Function
+    keeps on its ``ctx`` is not counted): ``with SavedBytes() as saved: ...``, then
+    ``saved.bytes``."""
+
+    def __enter__(self):
+        self.bytes = 0
+        self._hooks = torch.autograd.graph.saved_tensors_hooks(self._pack, lambda t: t)
+        self._hooks.__enter__()
+        return self
+
+    def _pack(self, t):
+        self.bytes += t.numel() * t.element_size()
+        return t
+
+    def __exit__(self, *exc):
+        self._hooks.__exit__(*exc)
 
 
 def detach(sim):
